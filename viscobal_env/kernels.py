@@ -1,0 +1,557 @@
+"""Compiled hot path: closed-form planar rigid-body terms, contact law, integrator, control step.
+
+Every numba kernel of the simulator lives in this one module on purpose: numba's on-disk cache
+(``cache=True``) is invalidated per source file, so a kernel that called a kernel in another
+file could keep running a stale compiled copy of its callee after an edit.
+
+Rigid-body terms (``rigid_body_terms``)
+---------------------------------------
+Bodies: base, right thigh, right shank, left thigh, left shank. For a body point P with world
+position p_P, the point Jacobian J_P (2 x 7) maps the generalised velocity v to the world
+velocity of P, and the drift d_P = J_P' v is its acceleration when v' = 0 (the "classical"
+acceleration, pinocchio's LOCAL_WORLD_ALIGNED convention). With omega_b = v[2] the base rate,
+omega_t = omega_b + v_hip the thigh/shank rate, r_hb the base-origin->hip vector, r_P the
+hip->P vector, s' the knee rate and e_t = R(theta + phi) (0, 1) the knee axis::
+
+    d_P = omega_b x u_b - omega_b^2 r_hb - omega_t^2 r_P + 2 omega_t s' (z x e_t)
+
+where u_b = R(theta) (v[0], v[1]) is the base velocity in world axes and z x (a_y, a_z) =
+(-a_z, a_y). By the principle of virtual power (valid for the base-frame quasi-velocities of
+the planar joint):
+
+    M = sum_b m_b J_b^T J_b + I_b j_b^T j_b,   h = sum_b m_b J_b^T (d_b + (0, g))
+
+with J_b the Jacobian of body b's COM and j_b its (constant) angular-velocity row. In the plane
+the rotational inertia contributes no Coriolis term. The CoM, its Jacobian and drift are the
+mass-weighted means; the centroidal angular momentum about world X is
+
+    L = A_g v,  A_g = sum_b m_b (p_b - c) x J_b + I_b j_b,  dA_g v = sum_b m_b (p_b - c) x d_b
+
+with a x b = a_y b_z - a_z b_y (the sum of m_b (p_b' - c') x p_b' vanishes).
+
+Workspace layout: ``terms`` is a flat float64 buffer; the ``OFF_*`` constants below give the
+offset of each quantity. ``viscobal_env.model.ModelTerms`` exposes named views of it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# ---- parameter vector (viscobal_env.robot.BipedParams.to_array field order) -----------------
+P_BASE_M, P_BASE_I, P_BASE_CY, P_BASE_CZ = 0, 1, 2, 3
+P_THIGH_M, P_THIGH_I, P_THIGH_CY, P_THIGH_CZ = 4, 5, 6, 7
+P_SHANK_M, P_SHANK_I, P_SHANK_CY, P_SHANK_CZ = 8, 9, 10, 11
+P_HIP_W, P_HIP_Z, P_KNEE_Y, P_KNEE_Z, P_ANKLE_Z, P_GRAVITY = 12, 13, 14, 15, 16, 17
+
+# ---- rigid-body terms workspace ---------------------------------------------------------------
+OFF_M = 0  # (7, 7) joint-space inertia matrix
+OFF_H = 49  # (7,) Coriolis + gravity, h(q, v)
+OFF_JC = 56  # (4, 7) contact Jacobian, rows (L y, L z, R y, R z)
+OFF_DJC = 84  # (4,) contact drift Jc' v [m/s^2]
+OFF_PF = 88  # (4,) foot positions (L y, L z, R y, R z) [m]
+OFF_VF = 92  # (4,) foot velocities [m/s]
+OFF_COM = 96  # (2,) CoM (y, z) [m]
+OFF_VCOM = 98  # (2,) CoM velocity [m/s]
+OFF_JCOM = 100  # (2, 7) CoM Jacobian
+OFF_DCOM = 114  # (2,) CoM drift Jcom' v [m/s^2]
+OFF_AG = 116  # (7,) centroidal angular-momentum row A_g
+OFF_L = 123  # angular momentum about the CoM, world X [kg m^2/s]
+OFF_DAGV = 124  # its drift dA_g v [N m]
+OFF_SCRATCH = 125  # 7 points x (pos 2 + J 14 + drift 2)
+N_POINTS = 7
+POINT_STRIDE = 18
+TERMS_SIZE = OFF_SCRATCH + N_POINTS * POINT_STRIDE
+
+# ---- simulator parameter vector ---------------------------------------------------------------
+S_KY, S_KZ, S_BY, S_BZ, S_MU = 0, 1, 2, 3, 4
+S_DT, S_NSUB, S_FILTER_TAU = 5, 6, 7
+S_COULOMB = 8  # 4 entries, joint order
+S_FORCE_BOUND = 12
+S_FORCE_LAG = 13
+S_SPRING_K = 14  # 4 entries
+S_SPRING_REST = 18  # 4 entries
+SIM_PARAMS_SIZE = 22
+
+# ---- per-control-step report --------------------------------------------------------------------
+R_COM, R_VCOM, R_ACOM, R_JCOM, R_SCOM = 0, 2, 4, 6, 8  # (y, z) each
+R_DDF = 10  # (4,) finite-difference force second derivative [N/s^2]
+R_L, R_DL, R_DDL = 14, 15, 16  # angular momentum and its two derivatives from forces
+R_SUBSTEPS = 17  # sub-steps completed (= n_substeps unless diverged)
+REPORT_SIZE = 18
+
+# ---- status codes -------------------------------------------------------------------------------
+STATUS_OK = 0
+STATUS_NONFINITE_STATE = 1
+STATUS_FORCE_BOUND = 2
+STATUS_NONFINITE_INPUT = 3
+
+# ---- sub-step scratch (inside the simulator's scratch buffer) ----------------------------------
+W_GEN, W_RHS, W_VDOT, W_DQ, W_QN, W_CHOL = 0, 7, 14, 21, 28, 36
+SCRATCH_SIZE = 36 + 49
+
+
+@njit(cache=True)
+def _point(p, q, v, leg, on_shank, ly, lz, out):
+    """Position, 2x7 Jacobian and drift of a body-fixed point (layout: pos 2, J 14, drift 2).
+
+    ``leg`` is -1 for the base, 0 for the right leg, 1 for the left leg. ``(ly, lz)`` is the
+    point in the base frame (base), hip frame (thigh) or knee frame (shank); the lateral
+    coordinate is given outward and mirrored here.
+    """
+    c = q[2]
+    s = q[3]
+    wb = v[2]
+    uby = c * v[0] - s * v[1]
+    ubz = s * v[0] + c * v[1]
+    for k in range(2, 18):
+        out[k] = 0.0
+    out[2 + 0] = c
+    out[2 + 7] = s
+    out[2 + 1] = -s
+    out[2 + 8] = c
+    if leg < 0:
+        ry = c * ly - s * lz
+        rz = s * ly + c * lz
+        out[0] = q[0] + ry
+        out[1] = q[1] + rz
+        out[2 + 2] = -rz
+        out[2 + 9] = ry
+        out[16] = -wb * ubz - wb * wb * ry
+        out[17] = wb * uby - wb * wb * rz
+        return
+    sigma = -1.0 if leg == 0 else 1.0
+    qi = 4 + 2 * leg
+    vi = 3 + 2 * leg
+    hy = sigma * p[P_HIP_W]
+    hz = p[P_HIP_Z]
+    rhy = c * hy - s * hz
+    rhz = s * hy + c * hz
+    cp = np.cos(q[qi])
+    sp = np.sin(q[qi])
+    ct = c * cp - s * sp
+    st = s * cp + c * sp
+    if on_shank:
+        ky = sigma * (p[P_KNEE_Y] + ly)
+        kz = p[P_KNEE_Z] + q[qi + 1] + lz
+    else:
+        ky = sigma * ly
+        kz = lz
+    rpy = ct * ky - st * kz
+    rpz = st * ky + ct * kz
+    out[0] = q[0] + rhy + rpy
+    out[1] = q[1] + rhz + rpz
+    out[2 + 2] = -(rhz + rpz)
+    out[2 + 9] = rhy + rpy
+    out[2 + vi] = -rpz
+    out[2 + 7 + vi] = rpy
+    wt = wb + v[vi]
+    dy = -wb * ubz - wb * wb * rhy - wt * wt * rpy
+    dz = wb * uby - wb * wb * rhz - wt * wt * rpz
+    if on_shank:
+        out[2 + vi + 1] = -st
+        out[2 + 7 + vi + 1] = ct
+        sd = v[vi + 1]
+        dy -= 2.0 * wt * sd * ct
+        dz -= 2.0 * wt * sd * st
+    out[16] = dy
+    out[17] = dz
+
+
+@njit(cache=True)
+def rigid_body_terms(p, q, v, full, terms):
+    """Fill ``terms`` with M, h, contact kinematics and (if ``full``) CoM and momentum terms.
+
+    Args:
+        p: packed ``BipedParams``.
+        q: configuration, shape (8,).
+        v: generalised velocity, shape (7,).
+        full: also compute the CoM, its Jacobian and drift, and the centroidal momentum.
+        terms: flat workspace of size ``TERMS_SIZE``, written in place.
+    """
+    g = p[P_GRAVITY]
+    sc = terms[OFF_SCRATCH:]
+    # bodies 0..4: base, r-thigh, r-shank, l-thigh, l-shank COMs; points 5, 6: r-, l-ankle.
+    _point(p, q, v, -1, False, p[P_BASE_CY], p[P_BASE_CZ], sc[0:18])
+    _point(p, q, v, 0, False, p[P_THIGH_CY], p[P_THIGH_CZ], sc[18:36])
+    _point(p, q, v, 0, True, p[P_SHANK_CY], p[P_SHANK_CZ], sc[36:54])
+    _point(p, q, v, 1, False, p[P_THIGH_CY], p[P_THIGH_CZ], sc[54:72])
+    _point(p, q, v, 1, True, p[P_SHANK_CY], p[P_SHANK_CZ], sc[72:90])
+    _point(p, q, v, 0, True, 0.0, p[P_ANKLE_Z], sc[90:108])
+    _point(p, q, v, 1, True, 0.0, p[P_ANKLE_Z], sc[108:126])
+
+    for k in range(OFF_M, OFF_H + 7):
+        terms[k] = 0.0
+    for b in range(5):
+        if b == 0:
+            m = p[P_BASE_M]
+            inertia = p[P_BASE_I]
+            hip_v = -1
+        elif b == 1 or b == 3:
+            m = p[P_THIGH_M]
+            inertia = p[P_THIGH_I]
+            hip_v = 3 if b == 1 else 5
+        else:
+            m = p[P_SHANK_M]
+            inertia = p[P_SHANK_I]
+            hip_v = 3 if b == 2 else 5
+        o = b * POINT_STRIDE
+        gy = sc[o + 16]
+        gz = sc[o + 17] + g
+        for i in range(7):
+            jyi = sc[o + 2 + i]
+            jzi = sc[o + 9 + i]
+            if jyi == 0.0 and jzi == 0.0:
+                continue
+            terms[OFF_H + i] += m * (jyi * gy + jzi * gz)
+            for j in range(7):
+                terms[OFF_M + 7 * i + j] += m * (jyi * sc[o + 2 + j] + jzi * sc[o + 9 + j])
+        terms[OFF_M + 7 * 2 + 2] += inertia
+        if hip_v > 0:
+            terms[OFF_M + 7 * 2 + hip_v] += inertia
+            terms[OFF_M + 7 * hip_v + 2] += inertia
+            terms[OFF_M + 7 * hip_v + hip_v] += inertia
+
+    # contact points: rows (L y, L z, R y, R z); point 6 is the left ankle, 5 the right.
+    for foot in range(2):
+        o = (6 - foot) * POINT_STRIDE
+        for a in range(2):
+            row = 2 * foot + a
+            terms[OFF_PF + row] = sc[o + a]
+            vel = 0.0
+            for j in range(7):
+                jj = sc[o + 2 + 7 * a + j]
+                terms[OFF_JC + 7 * row + j] = jj
+                vel += jj * v[j]
+            terms[OFF_VF + row] = vel
+            terms[OFF_DJC + row] = sc[o + 16 + a]
+
+    if full:
+        _centroidal_terms(p, v, terms)
+
+
+@njit(cache=True)
+def _centroidal_terms(p, v, terms):
+    """CoM, its Jacobian and drift, and the centroidal angular momentum (needs the point scratch)."""
+    sc = terms[OFF_SCRATCH:]
+    mtot = p[P_BASE_M] + 2.0 * p[P_THIGH_M] + 2.0 * p[P_SHANK_M]
+    for k in range(OFF_COM, OFF_SCRATCH):
+        terms[k] = 0.0
+    for b in range(5):
+        m = p[P_BASE_M] if b == 0 else (p[P_THIGH_M] if b == 1 or b == 3 else p[P_SHANK_M])
+        o = b * POINT_STRIDE
+        w = m / mtot
+        terms[OFF_COM] += w * sc[o]
+        terms[OFF_COM + 1] += w * sc[o + 1]
+        terms[OFF_DCOM] += w * sc[o + 16]
+        terms[OFF_DCOM + 1] += w * sc[o + 17]
+        for j in range(14):
+            terms[OFF_JCOM + j] += w * sc[o + 2 + j]
+    cy = terms[OFF_COM]
+    cz = terms[OFF_COM + 1]
+    for a in range(2):
+        acc = 0.0
+        for j in range(7):
+            acc += terms[OFF_JCOM + 7 * a + j] * v[j]
+        terms[OFF_VCOM + a] = acc
+    dagv = 0.0
+    for b in range(5):
+        if b == 0:
+            m = p[P_BASE_M]
+            inertia = p[P_BASE_I]
+            hip_v = -1
+        else:
+            m = p[P_THIGH_M] if b == 1 or b == 3 else p[P_SHANK_M]
+            inertia = p[P_THIGH_I] if b == 1 or b == 3 else p[P_SHANK_I]
+            hip_v = 3 if b <= 2 else 5
+        o = b * POINT_STRIDE
+        ry = sc[o] - cy
+        rz = sc[o + 1] - cz
+        for j in range(7):
+            terms[OFF_AG + j] += m * (ry * sc[o + 9 + j] - rz * sc[o + 2 + j])
+        terms[OFF_AG + 2] += inertia
+        if hip_v > 0:
+            terms[OFF_AG + hip_v] += inertia
+        dagv += m * (ry * sc[o + 17] - rz * sc[o + 16])
+    ang = 0.0
+    for j in range(7):
+        ang += terms[OFF_AG + j] * v[j]
+    terms[OFF_L] = ang
+    terms[OFF_DAGV] = dagv
+
+
+@njit(cache=True)
+def integrate_configuration(q, dq, q_out):
+    """q_out = q (+) dq on R^2 x SO(2) x R^4, the planar joint's Lie-group update.
+
+    The base increment (dq[0], dq[1]) is in the base frame and dq[2] is the rotation; the
+    translation moves along the SE(2) exponential, exactly as pinocchio's ``integrate``::
+
+        t = R(theta) V(dtheta) (dq0, dq1),  V(a) = [[sin a / a, -(1 - cos a)/a],
+                                                    [(1 - cos a)/a, sin a / a]]
+    """
+    a = dq[2]
+    if abs(a) < 1e-6:
+        sa = 1.0 - a * a / 6.0
+        ca = a / 2.0 - a * a * a / 24.0
+    else:
+        sa = np.sin(a) / a
+        ca = (1.0 - np.cos(a)) / a
+    ty = sa * dq[0] - ca * dq[1]
+    tz = ca * dq[0] + sa * dq[1]
+    c = q[2]
+    s = q[3]
+    q_out[0] = q[0] + c * ty - s * tz
+    q_out[1] = q[1] + s * ty + c * tz
+    cda = np.cos(a)
+    sda = np.sin(a)
+    q_out[2] = c * cda - s * sda
+    q_out[3] = s * cda + c * sda
+    for j in range(4):
+        q_out[4 + j] = q[4 + j] + dq[3 + j]
+
+
+@njit(cache=True)
+def cholesky_solve(A, b, chol, x):
+    """Solve A x = b for a 7x7 symmetric positive-definite A (``chol`` is a 49-entry scratch).
+
+    A non-positive pivot yields NaN, which the caller's finiteness check turns into divergence.
+    """
+    n = 7
+    for j in range(n):
+        s = A[7 * j + j]
+        for k in range(j):
+            s -= chol[7 * j + k] * chol[7 * j + k]
+        d = np.sqrt(s) if s > 0.0 else np.nan
+        chol[7 * j + j] = d
+        for i in range(j + 1, n):
+            t = A[7 * i + j]
+            for k in range(j):
+                t -= chol[7 * i + k] * chol[7 * j + k]
+            chol[7 * i + j] = t / d
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t -= chol[7 * i + k] * x[k]
+        x[i] = t / chol[7 * i + i]
+    for i in range(n - 1, -1, -1):
+        t = x[i]
+        for k in range(i + 1, n):
+            t -= chol[7 * k + i] * x[k]
+        x[i] = t / chol[7 * i + i]
+
+
+@njit(cache=True)
+def contact_forces(pf, vf, rest, in_contact, sim_params, f, df):
+    """Visco-elastic point contacts, per foot i (rows 2i, 2i+1 = y, z), in place.
+
+    With d = p - p0 the displacement from the rest position and p' the foot velocity::
+
+        f = -K d - B p'        (K = diag(K_y, K_z), B = diag(B_y, B_z))
+        f_z <- max(f_z, 0)     (unilateral: damping may not pull)
+        |f_y| <= mu f_z        (slip as force saturation; the anchor p0 is NOT moved)
+        f' = -K p'             (the reported derivative omits -B p'', as the published code)
+
+    A foot above its rest height (d_z > 0) carries no force and no derivative and is marked
+    out of contact; when it comes back into contact its tangential anchor p0_y is reset to
+    the current foot y (no lateral preload). ``mu < 0`` disables the slip saturation.
+    """
+    ky = sim_params[S_KY]
+    kz = sim_params[S_KZ]
+    by = sim_params[S_BY]
+    bz = sim_params[S_BZ]
+    mu = sim_params[S_MU]
+    for i in range(2):
+        iy = 2 * i
+        iz = iy + 1
+        dz = pf[iz] - rest[iz]
+        if dz > 0.0:
+            f[iy] = 0.0
+            f[iz] = 0.0
+            df[iy] = 0.0
+            df[iz] = 0.0
+            in_contact[i] = 0.0
+            continue
+        if in_contact[i] == 0.0:
+            rest[iy] = pf[iy]
+            in_contact[i] = 1.0
+        fy = -ky * (pf[iy] - rest[iy]) - by * vf[iy]
+        fz = -kz * dz - bz * vf[iz]
+        if fz < 0.0:
+            fz = 0.0
+        if mu >= 0.0:
+            lim = mu * fz
+            if fy > lim:
+                fy = lim
+            elif fy < -lim:
+                fy = -lim
+        f[iy] = fy
+        f[iz] = fz
+        df[iy] = -ky * vf[iy]
+        df[iz] = -kz * vf[iz]
+
+
+@njit(cache=True)
+def control_step(p, sp, q, v, f, df, rest, in_contact, filt, cmd, terms, scratch, report):
+    """Advance the state by one control period: ``n_substeps`` sub-steps with the command held.
+
+    On entry ``terms`` must hold ``rigid_body_terms(q, v, full=True)``; on a normal exit it
+    holds the terms of the new state (so the next call starts without recomputing them).
+    Each sub-step of length dt (reference-facts 2.1, 2.5):
+
+    1. u = LPF(cmd) if the torque filter is on (first-order Tustin, tau_f = 1/(2 pi f_c))::
+
+           y_k = (dt x_k + dt x_{k-1} - (dt - 2 tau_f) y_{k-1}) / (2 tau_f + dt)
+
+       initialised on the first sub-step after reset with y = cmd, x_prev = 0, as published;
+    2. joint Coulomb friction u_j -= tau_c,j sign(v_j), then passive joint springs
+       u_j -= k_j (q_j - r_j);
+    3. v' = M^-1 (u - h + Jc^T f), with f the stored contact force; in the published
+       ("lagged") mode f was computed from the previous sub-step's state;
+    4. v+ = v + dt v',  q+ = q (+) dt (v + dt v' / 2)  (semi-implicit: Euler in v, midpoint in q);
+    5. the contact force is recomputed; in lagged mode from the kinematics *before* step 4.
+
+    A non-finite new state stops the step before it is committed (status 1); a contact force
+    beyond the bound stops it after (status 2). A non-finite command is refused (status 3).
+    After the sub-steps, ``report`` receives the CoM state and the finite-difference
+    derivatives of reference-facts 2.4 over the control period.
+
+    Returns:
+        A status code, ``STATUS_OK`` on success.
+    """
+    for i in range(7):
+        if not np.isfinite(cmd[i]):
+            return STATUS_NONFINITE_INPUT
+    n_sub = int(sp[S_NSUB])
+    dt = sp[S_DT]
+    tau_f = sp[S_FILTER_TAU]
+    lag = sp[S_FORCE_LAG] > 0.0
+    bound = sp[S_FORCE_BOUND]
+    mtot = p[P_BASE_M] + 2.0 * p[P_THIGH_M] + 2.0 * p[P_SHANK_M]
+    g = p[P_GRAVITY]
+
+    vcom0y = terms[OFF_VCOM]
+    vcom0z = terms[OFF_VCOM + 1]
+    af0y = (f[0] + f[2]) / mtot
+    af0z = (f[1] + f[3]) / mtot - g
+    j0y = (df[0] + df[2]) / mtot
+    j0z = (df[1] + df[3]) / mtot
+    for i in range(4):
+        report[R_DDF + i] = df[i]
+
+    gen = scratch[W_GEN : W_GEN + 7]
+    rhs = scratch[W_RHS : W_RHS + 7]
+    vdot = scratch[W_VDOT : W_VDOT + 7]
+    dq = scratch[W_DQ : W_DQ + 7]
+    qn = scratch[W_QN : W_QN + 8]
+    chol = scratch[W_CHOL : W_CHOL + 49]
+    pf = terms[OFF_PF : OFF_PF + 4]
+    vf = terms[OFF_VF : OFF_VF + 4]
+
+    done = 0
+    status = STATUS_OK
+    for k in range(n_sub):
+        if k > 0:
+            rigid_body_terms(p, q, v, False, terms)
+        for i in range(7):
+            u = cmd[i]
+            if tau_f > 0.0:
+                if filt[14] == 0.0:
+                    filt[i] = 0.0
+                    filt[7 + i] = u
+                y = (dt * u + dt * filt[i] - (dt - 2.0 * tau_f) * filt[7 + i]) / (2.0 * tau_f + dt)
+                filt[i] = u
+                filt[7 + i] = y
+                u = y
+            gen[i] = u
+        filt[14] = 1.0
+        for j in range(4):
+            vj = v[3 + j]
+            if vj > 0.0:
+                gen[3 + j] -= sp[S_COULOMB + j]
+            elif vj < 0.0:
+                gen[3 + j] += sp[S_COULOMB + j]
+            gen[3 + j] -= sp[S_SPRING_K + j] * (q[4 + j] - sp[S_SPRING_REST + j])
+        if not lag:
+            contact_forces(pf, vf, rest, in_contact, sp, f, df)
+        for i in range(7):
+            acc = gen[i] - terms[OFF_H + i]
+            for r in range(4):
+                acc += terms[OFF_JC + 7 * r + i] * f[r]
+            rhs[i] = acc
+        cholesky_solve(terms[OFF_M : OFF_M + 49], rhs, chol, vdot)
+        finite = True
+        for i in range(7):
+            dq[i] = dt * (v[i] + 0.5 * dt * vdot[i])
+            if not np.isfinite(dq[i]) or not np.isfinite(vdot[i]):
+                finite = False
+        if not finite:
+            status = STATUS_NONFINITE_STATE
+            break
+        integrate_configuration(q, dq, qn)
+        for i in range(8):
+            if not np.isfinite(qn[i]):
+                finite = False
+        if not finite:
+            status = STATUS_NONFINITE_STATE
+            break
+        if lag:
+            contact_forces(pf, vf, rest, in_contact, sp, f, df)
+        for i in range(8):
+            q[i] = qn[i]
+        for i in range(7):
+            v[i] += dt * vdot[i]
+        done += 1
+        over = False
+        for i in range(4):
+            if not abs(f[i]) <= bound:
+                over = True
+        if over:
+            status = STATUS_FORCE_BOUND
+            break
+
+    rigid_body_terms(p, q, v, True, terms)
+    # report: CoM state at the end and finite differences over the elapsed time
+    span = done * dt if done > 0 else dt
+    report[R_COM] = terms[OFF_COM]
+    report[R_COM + 1] = terms[OFF_COM + 1]
+    report[R_VCOM] = terms[OFF_VCOM]
+    report[R_VCOM + 1] = terms[OFF_VCOM + 1]
+    report[R_ACOM] = (terms[OFF_VCOM] - vcom0y) / span
+    report[R_ACOM + 1] = (terms[OFF_VCOM + 1] - vcom0z) / span
+    report[R_JCOM] = ((f[0] + f[2]) / mtot - af0y) / span
+    report[R_JCOM + 1] = ((f[1] + f[3]) / mtot - g - af0z) / span
+    report[R_SCOM] = ((df[0] + df[2]) / mtot - j0y) / span
+    report[R_SCOM + 1] = ((df[1] + df[3]) / mtot - j0z) / span
+    for i in range(4):
+        report[R_DDF + i] = (df[i] - report[R_DDF + i]) / span
+    centroidal_force_terms(terms, f, df, report)
+    report[R_SUBSTEPS] = done
+    return status
+
+
+@njit(cache=True)
+def centroidal_force_terms(terms, f, df, report):
+    """Angular momentum L (kinematic) and L', L'' from the contact forces, about the CoM::
+
+        L'  = sum_i (p_i - c) x f_i
+        L'' = sum_i (p_i' - c') x f_i + (p_i - c) x f_i'
+    """
+    cy = terms[OFF_COM]
+    cz = terms[OFF_COM + 1]
+    vy = terms[OFF_VCOM]
+    vz = terms[OFF_VCOM + 1]
+    dl = 0.0
+    ddl = 0.0
+    for i in range(2):
+        ry = terms[OFF_PF + 2 * i] - cy
+        rz = terms[OFF_PF + 2 * i + 1] - cz
+        wy = terms[OFF_VF + 2 * i] - vy
+        wz = terms[OFF_VF + 2 * i + 1] - vz
+        fy = f[2 * i]
+        fz = f[2 * i + 1]
+        dl += ry * fz - rz * fy
+        ddl += wy * fz - wz * fy + ry * df[2 * i + 1] - rz * df[2 * i]
+    report[R_L] = terms[OFF_L]
+    report[R_DL] = dl
+    report[R_DDL] = ddl
