@@ -63,6 +63,13 @@ N_POINTS = 7
 POINT_STRIDE = 18
 TERMS_SIZE = OFF_SCRATCH + N_POINTS * POINT_STRIDE
 
+# Columns of v that move each body (base, r-thigh, r-shank, l-thigh, l-shank): the sparsity of
+# the body Jacobians, used to skip structural zeros when accumulating M and h.
+_BODY_COLS = np.array(
+    [[0, 1, 2, 0, 0], [0, 1, 2, 3, 0], [0, 1, 2, 3, 4], [0, 1, 2, 5, 0], [0, 1, 2, 5, 6]], dtype=np.int64
+)
+_BODY_NCOLS = np.array([3, 4, 5, 4, 5], dtype=np.int64)
+
 # ---- simulator parameter vector ---------------------------------------------------------------
 S_KY, S_KZ, S_BY, S_BZ, S_MU = 0, 1, 2, 3, 4
 S_DT, S_NSUB, S_FILTER_TAU = 5, 6, 7
@@ -86,16 +93,26 @@ STATUS_NONFINITE_STATE = 1
 STATUS_FORCE_BOUND = 2
 STATUS_NONFINITE_INPUT = 3
 
-# ---- sub-step scratch (inside the simulator's scratch buffer) ----------------------------------
-W_GEN, W_RHS, W_VDOT, W_DQ, W_QN, W_CHOL = 0, 7, 14, 21, 28, 36
-SCRATCH_SIZE = 36 + 49
+# ---- simulator state buffer (one flat array, so that a control step is a 4-argument call) -----
+X_Q = 0  # (8,) configuration
+X_V = 8  # (7,) generalised velocity
+X_F = 15  # (4,) stored contact force [N]
+X_DF = 19  # (4,) its derivative -K p' [N/s]
+X_REST = 23  # (4,) spring rest positions p0 [m]
+X_CONTACT = 27  # (2,) contact flags (1.0 = in contact)
+X_FILTER = 29  # (15,) torque filter: previous input (7), previous output (7), initialised flag
+X_CMD = 44  # (7,) command: base generalised force (3), joint torques (4)
+X_REPORT = 51  # (REPORT_SIZE,) per-control-step report
+X_SCRATCH = X_REPORT + REPORT_SIZE  # sub-step scratch: gen, rhs, vdot, dq (7 each), q_new (8), chol (49)
+STATE_SIZE = X_SCRATCH + 36 + 49
 
 
-@njit(cache=True)
-def _point(p, q, v, leg, on_shank, ly, lz, out):
+@njit(cache=True, error_model="numpy")
+def _point(p, q, v, leg, ct, st, on_shank, ly, lz, out):
     """Position, 2x7 Jacobian and drift of a body-fixed point (layout: pos 2, J 14, drift 2).
 
-    ``leg`` is -1 for the base, 0 for the right leg, 1 for the left leg. ``(ly, lz)`` is the
+    ``leg`` is -1 for the base, 0 for the right leg, 1 for the left leg; (ct, st) are the cosine
+    and sine of the leg's absolute angle theta + phi_hip (unused for the base). ``(ly, lz)`` is the
     point in the base frame (base), hip frame (thigh) or knee frame (shank); the lateral
     coordinate is given outward and mirrored here.
     """
@@ -127,10 +144,6 @@ def _point(p, q, v, leg, on_shank, ly, lz, out):
     hz = p[P_HIP_Z]
     rhy = c * hy - s * hz
     rhz = s * hy + c * hz
-    cp = np.cos(q[qi])
-    sp = np.sin(q[qi])
-    ct = c * cp - s * sp
-    st = s * cp + c * sp
     if on_shank:
         ky = sigma * (p[P_KNEE_Y] + ly)
         kz = p[P_KNEE_Z] + q[qi + 1] + lz
@@ -158,7 +171,7 @@ def _point(p, q, v, leg, on_shank, ly, lz, out):
     out[17] = dz
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rigid_body_terms(p, q, v, full, terms):
     """Fill ``terms`` with M, h, contact kinematics and (if ``full``) CoM and momentum terms.
 
@@ -172,13 +185,23 @@ def rigid_body_terms(p, q, v, full, terms):
     g = p[P_GRAVITY]
     sc = terms[OFF_SCRATCH:]
     # bodies 0..4: base, r-thigh, r-shank, l-thigh, l-shank COMs; points 5, 6: r-, l-ankle.
-    _point(p, q, v, -1, False, p[P_BASE_CY], p[P_BASE_CZ], sc[0:18])
-    _point(p, q, v, 0, False, p[P_THIGH_CY], p[P_THIGH_CZ], sc[18:36])
-    _point(p, q, v, 0, True, p[P_SHANK_CY], p[P_SHANK_CZ], sc[36:54])
-    _point(p, q, v, 1, False, p[P_THIGH_CY], p[P_THIGH_CZ], sc[54:72])
-    _point(p, q, v, 1, True, p[P_SHANK_CY], p[P_SHANK_CZ], sc[72:90])
-    _point(p, q, v, 0, True, 0.0, p[P_ANKLE_Z], sc[90:108])
-    _point(p, q, v, 1, True, 0.0, p[P_ANKLE_Z], sc[108:126])
+    c = q[2]
+    s = q[3]
+    cr = np.cos(q[4])
+    sr = np.sin(q[4])
+    cl = np.cos(q[6])
+    sl = np.sin(q[6])
+    ctr = c * cr - s * sr
+    str_ = s * cr + c * sr
+    ctl = c * cl - s * sl
+    stl = s * cl + c * sl
+    _point(p, q, v, -1, 1.0, 0.0, False, p[P_BASE_CY], p[P_BASE_CZ], sc[0:18])
+    _point(p, q, v, 0, ctr, str_, False, p[P_THIGH_CY], p[P_THIGH_CZ], sc[18:36])
+    _point(p, q, v, 0, ctr, str_, True, p[P_SHANK_CY], p[P_SHANK_CZ], sc[36:54])
+    _point(p, q, v, 1, ctl, stl, False, p[P_THIGH_CY], p[P_THIGH_CZ], sc[54:72])
+    _point(p, q, v, 1, ctl, stl, True, p[P_SHANK_CY], p[P_SHANK_CZ], sc[72:90])
+    _point(p, q, v, 0, ctr, str_, True, 0.0, p[P_ANKLE_Z], sc[90:108])
+    _point(p, q, v, 1, ctl, stl, True, 0.0, p[P_ANKLE_Z], sc[108:126])
 
     for k in range(OFF_M, OFF_H + 7):
         terms[k] = 0.0
@@ -198,13 +221,14 @@ def rigid_body_terms(p, q, v, full, terms):
         o = b * POINT_STRIDE
         gy = sc[o + 16]
         gz = sc[o + 17] + g
-        for i in range(7):
+        ncols = _BODY_NCOLS[b]
+        for a in range(ncols):
+            i = _BODY_COLS[b, a]
             jyi = sc[o + 2 + i]
             jzi = sc[o + 9 + i]
-            if jyi == 0.0 and jzi == 0.0:
-                continue
             terms[OFF_H + i] += m * (jyi * gy + jzi * gz)
-            for j in range(7):
+            for bb in range(ncols):
+                j = _BODY_COLS[b, bb]
                 terms[OFF_M + 7 * i + j] += m * (jyi * sc[o + 2 + j] + jzi * sc[o + 9 + j])
         terms[OFF_M + 7 * 2 + 2] += inertia
         if hip_v > 0:
@@ -230,7 +254,7 @@ def rigid_body_terms(p, q, v, full, terms):
         _centroidal_terms(p, v, terms)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _centroidal_terms(p, v, terms):
     """CoM, its Jacobian and drift, and the centroidal angular momentum (needs the point scratch)."""
     sc = terms[OFF_SCRATCH:]
@@ -280,7 +304,7 @@ def _centroidal_terms(p, v, terms):
     terms[OFF_DAGV] = dagv
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def integrate_configuration(q, dq, q_out):
     """q_out = q (+) dq on R^2 x SO(2) x R^4, the planar joint's Lie-group update.
 
@@ -311,7 +335,7 @@ def integrate_configuration(q, dq, q_out):
         q_out[4 + j] = q[4 + j] + dq[3 + j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def cholesky_solve(A, b, chol, x):
     """Solve A x = b for a 7x7 symmetric positive-definite A (``chol`` is a 49-entry scratch).
 
@@ -341,7 +365,7 @@ def cholesky_solve(A, b, chol, x):
         x[i] = t / chol[7 * i + i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def contact_forces(pf, vf, rest, in_contact, sim_params, f, df):
     """Visco-elastic point contacts, per foot i (rows 2i, 2i+1 = y, z), in place.
 
@@ -391,12 +415,13 @@ def contact_forces(pf, vf, rest, in_contact, sim_params, f, df):
         df[iz] = -kz * vf[iz]
 
 
-@njit(cache=True)
-def control_step(p, sp, q, v, f, df, rest, in_contact, filt, cmd, terms, scratch, report):
+@njit(cache=True, error_model="numpy")
+def control_step(p, sp, x, terms):
     """Advance the state by one control period: ``n_substeps`` sub-steps with the command held.
 
-    On entry ``terms`` must hold ``rigid_body_terms(q, v, full=True)``; on a normal exit it
-    holds the terms of the new state (so the next call starts without recomputing them).
+    ``x`` is the flat simulator state (``X_*`` offsets); the command is read from x[X_CMD:].
+    On entry ``terms`` must hold ``rigid_body_terms(q, v, full=True)``; on exit it holds the
+    terms of the new state (so the next call starts without recomputing them).
     Each sub-step of length dt (reference-facts 2.1, 2.5):
 
     1. u = LPF(cmd) if the torque filter is on (first-order Tustin, tau_f = 1/(2 pi f_c))::
@@ -413,12 +438,22 @@ def control_step(p, sp, q, v, f, df, rest, in_contact, filt, cmd, terms, scratch
 
     A non-finite new state stops the step before it is committed (status 1); a contact force
     beyond the bound stops it after (status 2). A non-finite command is refused (status 3).
-    After the sub-steps, ``report`` receives the CoM state and the finite-difference
+    After the sub-steps, the report receives the CoM state and the finite-difference
     derivatives of reference-facts 2.4 over the control period.
 
     Returns:
         A status code, ``STATUS_OK`` on success.
     """
+    q = x[X_Q : X_Q + 8]
+    v = x[X_V : X_V + 7]
+    f = x[X_F : X_F + 4]
+    df = x[X_DF : X_DF + 4]
+    rest = x[X_REST : X_REST + 4]
+    in_contact = x[X_CONTACT : X_CONTACT + 2]
+    filt = x[X_FILTER : X_FILTER + 15]
+    cmd = x[X_CMD : X_CMD + 7]
+    report = x[X_REPORT : X_REPORT + REPORT_SIZE]
+    scratch = x[X_SCRATCH:]
     for i in range(7):
         if not np.isfinite(cmd[i]):
             return STATUS_NONFINITE_INPUT
@@ -439,12 +474,12 @@ def control_step(p, sp, q, v, f, df, rest, in_contact, filt, cmd, terms, scratch
     for i in range(4):
         report[R_DDF + i] = df[i]
 
-    gen = scratch[W_GEN : W_GEN + 7]
-    rhs = scratch[W_RHS : W_RHS + 7]
-    vdot = scratch[W_VDOT : W_VDOT + 7]
-    dq = scratch[W_DQ : W_DQ + 7]
-    qn = scratch[W_QN : W_QN + 8]
-    chol = scratch[W_CHOL : W_CHOL + 49]
+    gen = scratch[0:7]
+    rhs = scratch[7:14]
+    vdot = scratch[14:21]
+    dq = scratch[21:28]
+    qn = scratch[28:36]
+    chol = scratch[36:85]
     pf = terms[OFF_PF : OFF_PF + 4]
     vf = terms[OFF_VF : OFF_VF + 4]
 
@@ -530,7 +565,7 @@ def control_step(p, sp, q, v, f, df, rest, in_contact, filt, cmd, terms, scratch
     return status
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def centroidal_force_terms(terms, f, df, report):
     """Angular momentum L (kinematic) and L', L'' from the contact forces, about the CoM::
 

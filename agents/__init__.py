@@ -1,0 +1,1 @@
+"""Agents: learned policies and controller adapters behind one predict interface (coming issues)."""

@@ -1,0 +1,1 @@
+"""Evaluation: the paper costs, the reproduction grid, figures and reports (coming issues)."""

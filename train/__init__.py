@@ -1,0 +1,1 @@
+"""Training scripts for the Stable-Baselines3 agents (coming issues)."""

@@ -1,0 +1,122 @@
+"""Benchmarks behind ``viscobal bench``: medians over repeated runs, never timed in unit tests.
+
+Each benchmark returns per-run wall times (seconds per unit of work). A "run" of a per-call
+benchmark times a batch of calls and divides, so the timer's own cost is negligible.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from viscobal_env.config import SimConfig
+from viscobal_env.model import BipedModel, ModelTerms
+from viscobal_env.sim import Simulator, study_initial_state
+
+_STARTUP_SCRIPT = """
+import time
+t0 = time.perf_counter()
+from viscobal_env.sim import Simulator
+sim = Simulator()
+sim.reset()
+sim.step(sim.static_torques())
+print(time.perf_counter() - t0)
+"""
+
+
+def _per_call(fn: Callable[[], object], batch: int, runs: int) -> list[float]:
+    fn()
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        for _ in range(batch):
+            fn()
+        out.append((time.perf_counter() - t0) / batch)
+    return out
+
+
+def bench_sim_control_step(runs: int) -> list[float]:
+    """One Simulator.step (10 sub-steps, contacts, integrator) at the study's stiff start."""
+    sim = Simulator(SimConfig(stiffness_multiplier=1.0))
+    sim.reset()
+    tau = sim.static_torques()
+    batch = 200
+
+    def one_batch_step():
+        if sim.steps >= 5000:
+            sim.reset()
+        sim.step(tau)
+
+    return _per_call(one_batch_step, batch, runs)
+
+
+def bench_model_terms(runs: int) -> list[float]:
+    """Everything a controller needs at one state: M, h, Jc, drifts, CoM, momentum (one call)."""
+    model = BipedModel()
+    q, v = study_initial_state(model, SimConfig())
+    out = ModelTerms()
+    return _per_call(lambda: model.compute(q, v, out, full=True), 1000, runs)
+
+
+def bench_sim_episode_6s(runs: int) -> list[float]:
+    """A whole 6 s episode (6000 steps) with the standing joint PD and logging."""
+    from controllers.joint_pd import StandingJointPD
+    from viscobal_env.episode import run_episode
+
+    sim = Simulator(SimConfig(stiffness_multiplier=1.0))
+    ctrl = StandingJointPD(sim.model)
+    out = []
+    run_episode(sim, ctrl, 0.01)
+    for _ in range(max(1, runs // 10)):
+        t0 = time.perf_counter()
+        run_episode(sim, ctrl, 6.0)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bench_sim_startup_cached(runs: int) -> list[float]:
+    """A fresh process: import, build, reset and step once, reusing numba's on-disk cache."""
+    cmd = [sys.executable, "-c", _STARTUP_SCRIPT]
+    subprocess.run(cmd, check=True, capture_output=True)  # make sure the cache is warm
+    out = []
+    for _ in range(max(1, runs // 20)):
+        res = subprocess.run(cmd, check=True, capture_output=True, text=True)
+        out.append(float(res.stdout.strip().splitlines()[-1]))
+    return out
+
+
+SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
+    "sim": {
+        "sim_control_step": bench_sim_control_step,
+        "model_terms": bench_model_terms,
+        "sim_episode_6s": bench_sim_episode_6s,
+        "sim_startup_cached": bench_sim_startup_cached,
+    },
+}
+
+
+def run_suite(suite: str, runs: int = 60, as_json: bool = False, stream=None) -> list[dict]:
+    """Run every benchmark of ``suite`` and print one line each (JSON objects with ``as_json``)."""
+    if suite not in SUITES:
+        raise ValueError(f"unknown benchmark suite {suite!r}; valid suites are {sorted(SUITES)}")
+    stream = stream if stream is not None else sys.stdout
+    results = []
+    for name, fn in SUITES[suite].items():
+        times = np.asarray(fn(runs)) * 1e6
+        row = {
+            "name": name,
+            "median_us": round(float(np.median(times)), 3),
+            "p90_us": round(float(np.percentile(times, 90)), 3),
+            "runs": int(times.size),
+        }
+        results.append(row)
+        if as_json:
+            print(json.dumps(row), file=stream, flush=True)
+        else:
+            print(f"{name:<24} median {row['median_us']:>14.3f} us   p90 {row['p90_us']:>14.3f} us   runs {row['runs']}", file=stream, flush=True)
+    return results

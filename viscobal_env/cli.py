@@ -1,0 +1,94 @@
+"""The ``viscobal`` command line: ``simulate`` and ``bench`` (later issues add more)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from viscobal_env.errors import ConfigError
+
+CONTROLLER_CHOICES = ("joint-pd",)
+NOISE_CHOICES = ("off", "published", "paper")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="viscobal", description="Balance control on visco-elastic ground.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="run one episode and write its trajectory and a plot")
+    sim.add_argument("--stiffness", default="stiff", help="soft|medium|stiff or a multiplier alpha > 0 (K = alpha 2e5 N/m); default stiff")
+    sim.add_argument("--controller", default="joint-pd", choices=CONTROLLER_CHOICES, help="controller (default joint-pd)")
+    sim.add_argument("--duration", type=float, default=6.0, help="episode length [s] (default 6)")
+    sim.add_argument("--noise", default="off", choices=NOISE_CHOICES, help="sensor noise: published code values, paper Table 3, or off")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the noise generator (default 0)")
+    sim.add_argument("--torque-filter", type=float, default=None, metavar="HZ", help="torque low-pass cut-off [Hz] (default off; the paper's noisy runs use 30)")
+    sim.add_argument("--coulomb", default="off", choices=("off", "published", "intended"), help="joint Coulomb friction (default off)")
+    sim.add_argument("--format", default="npz", choices=("npz", "csv"), help="trajectory file format (default npz)")
+    sim.add_argument("--out", default="runs/simulate", help="output directory (default runs/simulate)")
+
+    bench = sub.add_parser("bench", help="run benchmarks; one line per benchmark")
+    bench.add_argument("suite", choices=("sim",), help="benchmark suite")
+    bench.add_argument("--json", action="store_true", help="print one JSON object per line")
+    bench.add_argument("--runs", type=int, default=60, help="repetitions per benchmark (default 60)")
+    return parser
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from controllers.joint_pd import StandingJointPD
+    from viscobal_env.config import SimConfig, parse_stiffness
+    from viscobal_env.episode import FallCriteria, plot_trajectory, run_episode
+    from viscobal_env.sensors import NoiseParams, SensorModel
+    from viscobal_env.sim import Simulator
+
+    alpha = parse_stiffness(args.stiffness)
+    config = SimConfig(stiffness_multiplier=alpha, torque_filter_cutoff_hz=args.torque_filter, joint_coulomb=args.coulomb)
+    sim = Simulator(config)
+    controller = StandingJointPD(sim.model)
+    sensors, rng = None, None
+    if args.noise != "off":
+        params = NoiseParams() if args.noise == "published" else NoiseParams.paper_table3()
+        sensors = SensorModel(params, sim.model, config.stiffness)
+        rng = np.random.default_rng(args.seed)
+    t0 = time.perf_counter()
+    traj = run_episode(sim, controller, args.duration, sensors=sensors, rng=rng, fall=FallCriteria())
+    wall = time.perf_counter() - t0
+    traj.metadata.update({"stiffness_multiplier": alpha, "noise": args.noise, "seed": args.seed})
+    out = Path(args.out)
+    data_path = traj.save(out / f"trajectory.{args.format}")
+    plot_path = plot_trajectory(traj, out / "trajectory.png", title=f"{args.controller}, alpha = {alpha:g}")
+    com = traj.signals["com"]
+    print(
+        f"{args.controller} on alpha = {alpha:g} (K = {config.stiffness:.4g} N/m): {traj.outcome} "
+        f"after {traj.t[-1]:.3f} s{' (' + traj.reason + ')' if traj.reason else ''}; "
+        f"CoM drift {abs(com[-1, 0] - com[0, 0]):.4f} m; simulated in {wall:.2f} s"
+    )
+    print(f"wrote {data_path} and {plot_path}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``viscobal`` console script."""
+    args = _build_parser().parse_args(argv)
+    try:
+        if args.command == "simulate":
+            return _simulate(args)
+        if args.command == "bench":
+            from viscobal_env.bench import run_suite
+
+            if args.runs < 1:
+                raise ConfigError(f"--runs must be >= 1, got {args.runs}")
+            run_suite(args.suite, runs=args.runs, as_json=args.json)
+            return 0
+    except (ConfigError, ValueError) as exc:
+        print(f"viscobal {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""The visco-elastic contact simulator: one compiled call per 1 ms control step.
+
+Physics (reference-facts section 2): rigid-body dynamics of the reduced biped, point feet on
+linear spring-dampers (``kernels.contact_forces``), integrated with ``n_substeps`` sub-steps
+of a semi-implicit scheme (``kernels.control_step``); optional 30 Hz torque filter, joint
+Coulomb friction and passive joint springs inside the sub-steps; an external wrench on the
+base for pushes.
+
+Example:
+    >>> from viscobal_env.sim import Simulator
+    >>> sim = Simulator()
+    >>> sim.reset()
+    >>> ok = sim.step(sim.static_torques())
+    >>> ok, sim.time
+    (True, 0.001)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from viscobal_env import kernels as k
+from viscobal_env._validate import as_vector
+from viscobal_env.config import SimConfig
+from viscobal_env.errors import DimensionError, SimulationDiverged
+from viscobal_env.model import BipedModel, ModelTerms
+from viscobal_env.robot import NQ, NV, STUDY_Q0, STUDY_V0, reference_configuration
+
+_STATUS_TEXT = {
+    k.STATUS_NONFINITE_STATE: "the state became non-finite",
+    k.STATUS_FORCE_BOUND: "a contact force exceeded max_contact_force",
+    k.STATUS_NONFINITE_INPUT: "the command was non-finite",
+}
+
+
+def study_initial_state(model: BipedModel, config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's initial state (reference-facts 2.7).
+
+    The start configuration of the published study with the base lowered by m g / (2 K_z), so
+    that the springs carry the weight, and its start velocity projected on the contact null
+    space, v0 <- (I - Jc^+ Jc) v0, so that the feet are still and the CoM moves at about
+    0.1 m/s laterally: the "push".
+
+    Returns:
+        (q0 [8], v0 [7]).
+    """
+    q = STUDY_Q0.copy()
+    q[1] -= 0.5 * model.mass * model.gravity / config.stiffness
+    v = model.null_space_velocity(q, STUDY_V0)
+    return q, v
+
+
+class Simulator:
+    """Simulates the biped on visco-elastic ground.
+
+    Args:
+        config: physics and stepping; defaults to ``SimConfig()``.
+        model: the rigid-body model; defaults to ``BipedModel()``.
+
+    State after ``reset`` (read-only views, updated in place by ``step``): ``q`` [8], ``v``
+    [7], contact forces ``f`` [4] (L y, L z, R y, R z) [N], their derivative ``df`` [N/s]
+    (the published -K p', no damping part), and ``report``-derived CoM quantities.
+    """
+
+    def __init__(self, config: SimConfig | None = None, model: BipedModel | None = None) -> None:
+        self.config = config if config is not None else SimConfig()
+        self.model = model if model is not None else BipedModel()
+        cfg = self.config
+        sp = np.zeros(k.SIM_PARAMS_SIZE)
+        sp[k.S_KY] = sp[k.S_KZ] = cfg.stiffness
+        sp[k.S_BY] = sp[k.S_BZ] = cfg.damping
+        sp[k.S_MU] = cfg.friction_coefficient if cfg.slip else -1.0
+        sp[k.S_DT] = cfg.sub_dt
+        sp[k.S_NSUB] = cfg.n_substeps
+        sp[k.S_FILTER_TAU] = (
+            1.0 / (2.0 * math.pi * cfg.torque_filter_cutoff_hz) if cfg.torque_filter_cutoff_hz is not None else -1.0
+        )
+        sp[k.S_COULOMB : k.S_COULOMB + 4] = cfg.coulomb_friction
+        sp[k.S_FORCE_BOUND] = cfg.max_contact_force
+        sp[k.S_FORCE_LAG] = 1.0 if cfg.force_lag else 0.0
+        sp[k.S_SPRING_K : k.S_SPRING_K + 4] = cfg.joint_spring_stiffness
+        sp[k.S_SPRING_REST : k.S_SPRING_REST + 4] = cfg.joint_spring_rest
+        self._sp = sp
+        self._x = np.zeros(k.STATE_SIZE)
+        x = self._x
+        self._q = x[k.X_Q : k.X_Q + NQ]
+        self._v = x[k.X_V : k.X_V + NV]
+        self._f = x[k.X_F : k.X_F + 4]
+        self._df = x[k.X_DF : k.X_DF + 4]
+        #: Spring rest positions p0 (L y, L z, R y, R z) [m]: the ankles at the reference posture.
+        self._rest = x[k.X_REST : k.X_REST + 4]
+        self._in_contact = x[k.X_CONTACT : k.X_CONTACT + 2]
+        self._filter = x[k.X_FILTER : k.X_FILTER + 15]
+        self._cmd = x[k.X_CMD : k.X_CMD + 7]
+        self._report = x[k.X_REPORT : k.X_REPORT + k.REPORT_SIZE]
+        self.terms = ModelTerms()
+        self.rest_positions = self.model.terms(reference_configuration(), np.zeros(NV)).foot_pos.copy()
+        self.q = _readonly(self._q)
+        self.v = _readonly(self._v)
+        self.f = _readonly(self._f)
+        self.df = _readonly(self._df)
+        self.report = _readonly(self._report)
+        self.time = 0.0
+        self.steps = 0
+        self.diverged = False
+        self.divergence_reason = ""
+        self._is_reset = False
+
+    # ---- episode control ----------------------------------------------------------------------
+    def reset(self, q=None, v=None) -> None:
+        """Start an episode at (q, v); both default to ``study_initial_state``.
+
+        The contact force is the contact law at (q, v); its derivative starts at 0, as
+        published. The spring rest positions are the ankles at the reference posture.
+
+        Raises:
+            DimensionError, ValueError: q is not a finite (8,) with unit (cos, sin), or v not (7,).
+        """
+        if q is None or v is None:
+            q0, v0 = study_initial_state(self.model, self.config)
+            q = q0 if q is None else q
+            v = v0 if v is None else v
+        q = as_vector("q", q, NQ, "m, rad")
+        v = as_vector("v", v, NV, "m/s, rad/s")
+        norm = float(np.hypot(q[2], q[3]))
+        if abs(norm - 1.0) > 1e-6:
+            raise ValueError(f"q[2:4] must be (cos theta, sin theta) with norm 1, got norm {norm:.9g}")
+        self._q[:] = q
+        self._v[:] = v
+        self._rest[:] = self.rest_positions
+        self.model.compute(self._q, self._v, self.terms, full=True)
+        pf = self.terms.foot_pos
+        self._in_contact[:] = [pf[1] <= self._rest[1], pf[3] <= self._rest[3]]
+        k.contact_forces(pf, self.terms.foot_vel, self._rest, self._in_contact, self._sp, self._f, self._df)
+        self._df[:] = 0.0
+        self._filter[:] = 0.0
+        self._report[:] = 0.0
+        self._report[k.R_COM : k.R_COM + 2] = self.terms.com
+        self._report[k.R_VCOM : k.R_VCOM + 2] = self.terms.com_vel
+        self._report[k.R_ACOM : k.R_ACOM + 2] = self.contact_com_acceleration()
+        k.centroidal_force_terms(self.terms.buffer, self._f, self._df, self._report)
+        self.time = 0.0
+        self.steps = 0
+        self.diverged = False
+        self.divergence_reason = ""
+        self._is_reset = True
+
+    def step(self, tau: np.ndarray, base_wrench: np.ndarray | None = None) -> bool:
+        """Advance one control period with joint torques ``tau`` held constant.
+
+        Args:
+            tau: joint torques (rhip [N m], rknee [N], lhip [N m], lknee [N]), shape (4,).
+            base_wrench: optional push on the base origin, world (F_y [N], F_z [N], M_x [N m]).
+
+        Returns:
+            True if the step completed; False if it diverged (non-finite state or a contact
+            force past ``max_contact_force``): the state then holds the last finite sub-step,
+            ``divergence_reason`` says what happened, and further steps raise until ``reset``.
+
+        Raises:
+            SimulationDiverged: stepping after a divergence, or before ``reset``.
+            DimensionError, ValueError: tau or base_wrench of the wrong shape or non-finite.
+        """
+        if self.diverged or not self._is_reset:
+            raise SimulationDiverged(
+                f"cannot step: {self.divergence_reason or 'the simulator was never reset'}; call reset()"
+            )
+        tau = np.asarray(tau, dtype=np.float64)
+        if tau.shape != (4,):
+            raise DimensionError(f"tau must have shape (4,) [N m, N, N m, N], got shape {tau.shape}")
+        cmd = self._cmd
+        cmd[3:] = tau
+        if base_wrench is None:
+            cmd[0] = cmd[1] = cmd[2] = 0.0
+        else:
+            w = as_vector("base_wrench", base_wrench, 3, "N, N, N m")
+            c, s = self._q[2], self._q[3]
+            cmd[0] = c * w[0] + s * w[1]  # R(theta)^T F: generalised force on base-frame velocity
+            cmd[1] = -s * w[0] + c * w[1]
+            cmd[2] = w[2]
+        status = k.control_step(self.model.packed, self._sp, self._x, self.terms.buffer)
+        if status == k.STATUS_NONFINITE_INPUT:
+            name = "tau" if not np.all(np.isfinite(tau)) else "base_wrench"
+            raise ValueError(f"{name} must be finite, got {cmd[3:].tolist() if name == 'tau' else cmd[:3].tolist()}")
+        done = int(self._report[k.R_SUBSTEPS])
+        self.time += done * self.config.sub_dt
+        self.steps += 1
+        if status != k.STATUS_OK:
+            self.diverged = True
+            self.divergence_reason = (
+                f"{_STATUS_TEXT[status]} at t = {self.time:.4f} s (control step {self.steps}, sub-step {done + 1})"
+            )
+            return False
+        return True
+
+    # ---- derived measurements -------------------------------------------------------------------
+    @property
+    def in_contact(self) -> np.ndarray:
+        """Contact flags (left, right)."""
+        return self._in_contact.astype(bool)
+
+    def contact_com_acceleration(self) -> np.ndarray:
+        """CoM acceleration implied by the contact forces, sum(f)/m + g [m/s^2]."""
+        m = self.model.mass
+        return np.array([(self._f[0] + self._f[2]) / m, (self._f[1] + self._f[3]) / m - self.model.gravity])
+
+    def static_torques(self) -> np.ndarray:
+        """Joint torques balancing gravity against the current contact forces at v = 0."""
+        return self.model.static_torques(self._q, self._f)
+
+    def spring_energy(self) -> float:
+        """Elastic energy stored in the contact springs, 1/2 K |p - p0|^2 for feet in contact [J]."""
+        pf = self.terms.foot_pos
+        d = pf - self._rest
+        e = 0.0
+        for foot in range(2):
+            if self._in_contact[foot]:
+                e += 0.5 * self.config.stiffness * (d[2 * foot] ** 2 + d[2 * foot + 1] ** 2)
+        return e
+
+    def joint_spring_energy(self) -> float:
+        """Elastic energy of the passive joint springs [J]."""
+        ks = np.asarray(self.config.joint_spring_stiffness)
+        rest = np.asarray(self.config.joint_spring_rest)
+        return float(0.5 * np.sum(ks * (self._q[4:] - rest) ** 2))
+
+    def total_energy(self) -> float:
+        """Kinetic + gravitational + contact-spring + joint-spring energy [J]."""
+        return self.model.mechanical_energy(self._q, self._v) + self.spring_energy() + self.joint_spring_energy()
+
+
+def _readonly(arr: np.ndarray) -> np.ndarray:
+    view = arr.view()
+    view.flags.writeable = False
+    return view
