@@ -28,6 +28,13 @@ COULOMB_PRESETS: dict[str, tuple[float, float, float, float]] = {
 }
 
 
+#: Sub-step schemes: v+ = v + dt v', q+ = q (+) dt (v + w dt v') with weight w.
+#: "published" (w = 1/2) is the authors' scheme; it is not symplectic: on an undamped
+#: oscillator of frequency omega its energy grows at the rate dt omega^2 / 2 per second.
+#: "symplectic" (w = 1, i.e. q+ = q (+) dt v+) keeps the energy of conservative systems bounded.
+INTEGRATORS: dict[str, float] = {"published": 0.5, "symplectic": 1.0}
+
+
 def parse_stiffness(value: str | float) -> float:
     """Stiffness multiplier alpha from a preset name (soft, medium, stiff) or a number > 0."""
     if isinstance(value, str):
@@ -63,6 +70,7 @@ class SimConfig:
     n_substeps: int = 10  # [-] integration sub-steps per control period
     torque_filter_cutoff_hz: float | None = None  # [Hz] first-order torque low-pass; None = off
     joint_coulomb: str | tuple[float, float, float, float] = "off"  # preset name or 4 values
+    integrator: str = "published"  # "published" (midpoint position update) or "symplectic"
     force_lag: bool = True  # published: each sub-step uses the previous sub-step's force
     max_contact_force: float = 1.0e5  # [N] any |f| beyond this marks the step diverged
     joint_spring_stiffness: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # [N m/rad, N/m]
@@ -81,6 +89,8 @@ class SimConfig:
         if self.torque_filter_cutoff_hz is not None:
             check_positive("torque_filter_cutoff_hz", self.torque_filter_cutoff_hz, "[Hz] (or None for off)")
         check_positive("max_contact_force", self.max_contact_force, "[N]")
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError(f"integrator must be one of {sorted(INTEGRATORS)}, got {self.integrator!r}")
         _ = self.coulomb_friction  # validates the preset or values
         for name in ("joint_spring_stiffness", "joint_spring_rest"):
             values = getattr(self, name)

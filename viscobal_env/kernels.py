@@ -78,7 +78,8 @@ S_FORCE_BOUND = 12
 S_FORCE_LAG = 13
 S_SPRING_K = 14  # 4 entries
 S_SPRING_REST = 18  # 4 entries
-SIM_PARAMS_SIZE = 22
+S_POS_WEIGHT = 22  # w in q+ = q (+) dt (v + w dt v'): 0.5 published, 1.0 symplectic Euler
+SIM_PARAMS_SIZE = 23
 
 # ---- per-control-step report --------------------------------------------------------------------
 R_COM, R_VCOM, R_ACOM, R_JCOM, R_SCOM = 0, 2, 4, 6, 8  # (y, z) each
@@ -433,7 +434,8 @@ def control_step(p, sp, x, terms):
        u_j -= k_j (q_j - r_j);
     3. v' = M^-1 (u - h + Jc^T f), with f the stored contact force; in the published
        ("lagged") mode f was computed from the previous sub-step's state;
-    4. v+ = v + dt v',  q+ = q (+) dt (v + dt v' / 2)  (semi-implicit: Euler in v, midpoint in q);
+    4. v+ = v + dt v',  q+ = q (+) dt (v + w dt v'), with w = 1/2 as published (Euler in v,
+       midpoint in q) or w = 1 (symplectic Euler: q+ = q (+) dt v+);
     5. the contact force is recomputed; in lagged mode from the kinematics *before* step 4.
 
     A non-finite new state stops the step before it is committed (status 1); a contact force
@@ -462,6 +464,7 @@ def control_step(p, sp, x, terms):
     tau_f = sp[S_FILTER_TAU]
     lag = sp[S_FORCE_LAG] > 0.0
     bound = sp[S_FORCE_BOUND]
+    w_pos = sp[S_POS_WEIGHT]
     mtot = p[P_BASE_M] + 2.0 * p[P_THIGH_M] + 2.0 * p[P_SHANK_M]
     g = p[P_GRAVITY]
 
@@ -517,7 +520,7 @@ def control_step(p, sp, x, terms):
         cholesky_solve(terms[OFF_M : OFF_M + 49], rhs, chol, vdot)
         finite = True
         for i in range(7):
-            dq[i] = dt * (v[i] + 0.5 * dt * vdot[i])
+            dq[i] = dt * (v[i] + w_pos * dt * vdot[i])
             if not np.isfinite(dq[i]) or not np.isfinite(vdot[i]):
                 finite = False
         if not finite:
@@ -546,6 +549,9 @@ def control_step(p, sp, x, terms):
             break
 
     rigid_body_terms(p, q, v, True, terms)
+    if not lag:
+        # keep the stored force consistent with the final state (idempotent at the next step)
+        contact_forces(pf, vf, rest, in_contact, sp, f, df)
     # report: CoM state at the end and finite differences over the elapsed time
     span = done * dt if done > 0 else dt
     report[R_COM] = terms[OFF_COM]

@@ -23,7 +23,7 @@ import numpy as np
 
 from viscobal_env import kernels as k
 from viscobal_env._validate import as_vector
-from viscobal_env.config import SimConfig
+from viscobal_env.config import INTEGRATORS, SimConfig
 from viscobal_env.errors import DimensionError, SimulationDiverged
 from viscobal_env.model import BipedModel, ModelTerms
 from viscobal_env.robot import NQ, NV, STUDY_Q0, STUDY_V0, reference_configuration
@@ -82,6 +82,7 @@ class Simulator:
         sp[k.S_FORCE_LAG] = 1.0 if cfg.force_lag else 0.0
         sp[k.S_SPRING_K : k.S_SPRING_K + 4] = cfg.joint_spring_stiffness
         sp[k.S_SPRING_REST : k.S_SPRING_REST + 4] = cfg.joint_spring_rest
+        sp[k.S_POS_WEIGHT] = INTEGRATORS[cfg.integrator]
         self._sp = sp
         self._x = np.zeros(k.STATE_SIZE)
         x = self._x
