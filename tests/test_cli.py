@@ -1,0 +1,60 @@
+"""The ``viscobal`` command line and the compiled-kernel cache."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from viscobal_env.bench import run_suite
+from viscobal_env.cli import main
+
+
+def test_simulate_writes_trajectory_and_plot(tmp_path, capsys):
+    assert main(["simulate", "--stiffness", "stiff", "--duration", "0.5", "--out", str(tmp_path)]) == 0
+    data = np.load(tmp_path / "trajectory.npz")
+    assert data["t"].shape == (501,) and data["tau"].shape == (500, 4)
+    assert data["com"].shape == (501, 2) and np.all(np.isfinite(data["f"]))
+    meta = json.loads(str(data["metadata"]))
+    assert meta["outcome"] == "completed" and meta["sim_config"]["stiffness_multiplier"] == 1.0
+    assert (tmp_path / "trajectory.png").stat().st_size > 10_000
+    assert "completed after 0.500 s" in capsys.readouterr().out
+
+
+def test_simulate_soft_ground_reports_the_fall_as_csv(tmp_path, capsys):
+    assert main(["simulate", "--stiffness", "0.01", "--format", "csv", "--noise", "published", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "fell after" in out and "base tilt" in out
+    lines = (tmp_path / "trajectory.csv").read_text().splitlines()
+    assert lines[0].startswith("# {") and lines[2].startswith("t[s],q.base_y[m, rad]")
+    rows = np.loadtxt(tmp_path / "trajectory.csv", delimiter=",", skiprows=3)
+    assert rows.shape[1] == 1 + 8 + 7 + 4 + 4 + 2 * 5 + 1 + 2 + 4
+
+
+def test_simulate_rejects_bad_stiffness(capsys):
+    assert main(["simulate", "--stiffness", "-2", "--duration", "0.01"]) == 2
+    assert "stiffness multiplier alpha must be a finite number > 0" in capsys.readouterr().err
+
+
+def test_bench_prints_json_lines():
+    import io
+
+    stream = io.StringIO()
+    rows = run_suite("sim", runs=2, as_json=True, stream=stream)
+    names = [json.loads(line)["name"] for line in stream.getvalue().splitlines()]
+    assert names == ["sim_control_step", "model_terms", "sim_episode_6s", "sim_startup_cached"]
+    for row in rows:
+        assert set(row) == {"name", "median_us", "p90_us", "runs"} and row["median_us"] > 0
+
+
+def test_second_process_loads_kernels_from_the_numba_cache():
+    script = (
+        "from viscobal_env import kernels as k\n"
+        "from viscobal_env.sim import Simulator\n"
+        "s = Simulator(); s.reset(); s.step(s.static_torques())\n"
+        "print(sum(k.control_step.stats.cache_hits.values()), sum(k.control_step.stats.cache_misses.values()))\n"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True)
+    res = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True)
+    hits, misses = map(int, res.stdout.split())
+    assert hits >= 1 and misses == 0
