@@ -1,1 +1,1 @@
-"""Evaluation: the paper costs, the reproduction grid, figures and reports (coming issues)."""
+"""Evaluation: the paper's costs and stability verdict; the grid, figures and reports come next."""

@@ -22,7 +22,10 @@ def test_simulate_writes_trajectory_and_plot(tmp_path, capsys):
 
 
 def test_simulate_soft_ground_reports_the_fall_as_csv(tmp_path, capsys):
-    assert main(["simulate", "--stiffness", "0.01", "--format", "csv", "--noise", "published", "--out", str(tmp_path)]) == 0
+    assert (
+        main(["simulate", "--stiffness", "0.01", "--format", "csv", "--noise", "published", "--out", str(tmp_path)])
+        == 0
+    )
     out = capsys.readouterr().out
     assert "fell after" in out and "base tilt" in out
     lines = (tmp_path / "trajectory.csv").read_text().splitlines()
@@ -58,3 +61,23 @@ def test_second_process_loads_kernels_from_the_numba_cache():
     res = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True)
     hits, misses = map(int, res.stdout.split())
     assert hits >= 1 and misses == 0
+
+
+def test_tune_prints_tables_and_writes_the_gain_file(tmp_path, capsys):
+    out = tmp_path / "gains.json"
+    assert main(["tune", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "82.6343" in text and "295.822" in text  # K_j at w_u = 1e-12, K_p^m of TSID-Adm
+    from controllers.lqr_tuning import load_gain_file
+    from controllers.registry import GAIN_FILE
+
+    assert load_gain_file(out) == load_gain_file(GAIN_FILE)  # the packaged file is up to date
+
+
+def test_simulate_with_a_model_based_controller(tmp_path, capsys):
+    args = ["simulate", "--controller", "tsid-rigid", "--gains", "2", "--stiffness", "medium"]
+    assert main([*args, "--duration", "1.0", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "tsid-rigid on alpha = 0.1" in out and "completed" in out and "state cost" in out
+    assert main(["simulate", "--controller", "adm-ctrl", "--gains", "1", "--duration", "0.1"]) == 2
+    assert "gain_index for 'adm-ctrl' must be an integer in [0, 0]" in capsys.readouterr().err

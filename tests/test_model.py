@@ -3,8 +3,8 @@
 import numpy as np
 import pinocchio as pin
 import pytest
-
 from pinocchio_oracle import build_pinocchio_model, pinocchio_terms
+
 from viscobal_env.errors import DimensionError
 from viscobal_env.model import BipedModel
 from viscobal_env.robot import PUBLISHED_TOTAL_MASS, BipedParams, reference_configuration
@@ -27,8 +27,15 @@ def random_state(rng, large=True):
 def asymmetric_params():
     """Every proposed offset non-zero, so that no term hides behind a zero parameter."""
     return BipedParams(
-        base_com_y=0.03, base_com_z=0.05, thigh_com_y=0.01, shank_com_y=-0.015, hip_z=-0.02, knee_y=0.035,
-        thigh_inertia=0.03, shank_inertia=0.012, base_inertia=1.3,
+        base_com_y=0.03,
+        base_com_z=0.05,
+        thigh_com_y=0.01,
+        shank_com_y=-0.015,
+        hip_z=-0.02,
+        knee_y=0.035,
+        thigh_inertia=0.03,
+        shank_inertia=0.012,
+        base_inertia=1.3,
     )
 
 
@@ -106,7 +113,9 @@ def test_drifts_by_finite_differences(rng):
         np.testing.assert_allclose(fd_com, terms.com_drift, atol=2e-5 * (1 + np.abs(terms.com_drift).max()))
         l_plus = model.terms(model.integrate(q, h * v), v).ang_mom
         l_minus = model.terms(model.integrate(q, -h * v), v).ang_mom
-        assert (l_plus - l_minus) / (2 * h) == pytest.approx(terms.ang_mom_drift, abs=1e-5 * (1 + abs(terms.ang_mom_drift)))
+        assert (l_plus - l_minus) / (2 * h) == pytest.approx(
+            terms.ang_mom_drift, abs=1e-5 * (1 + abs(terms.ang_mom_drift))
+        )
 
 
 def test_mass_matrix_is_symmetric_positive_definite(rng):

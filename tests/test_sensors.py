@@ -84,6 +84,12 @@ def test_sensor_streams_are_reproducible():
     streams = []
     for _ in range(2):
         rng = np.random.default_rng(11)
-        streams.append(np.array([np.concatenate(
-            [m.q, m.v, m.f, m.df]) for m in (sensors.measure(0.0, sim.q, sim.v, sim.f, sim.df, rng) for _ in range(50))]))
+        streams.append(
+            np.array(
+                [
+                    np.concatenate([m.q, m.v, m.f, m.df])
+                    for m in (sensors.measure(0.0, sim.q, sim.v, sim.f, sim.df, rng) for _ in range(50))
+                ]
+            )
+        )
     np.testing.assert_array_equal(streams[0], streams[1])

@@ -65,8 +65,11 @@ def energy_drift(alpha, n_substeps, integrator, force_lag, duration=1.0):
     k_joint = np.array([2000.0, 5.0e4, 2000.0, 5.0e4])  # [N m/rad, N/m, N m/rad, N/m]
     rest = q[4:] + probe.static_torques() / k_joint
     cfg = base.replace(
-        n_substeps=n_substeps, integrator=integrator, force_lag=force_lag,
-        joint_spring_stiffness=tuple(k_joint), joint_spring_rest=tuple(rest),
+        n_substeps=n_substeps,
+        integrator=integrator,
+        force_lag=force_lag,
+        joint_spring_stiffness=tuple(k_joint),
+        joint_spring_rest=tuple(rest),
     )
     sim = Simulator(cfg)
     sim.reset(q, 0.3 * v)

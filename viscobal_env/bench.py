@@ -90,6 +90,50 @@ def bench_sim_startup_cached(runs: int) -> list[float]:
     return out
 
 
+def bench_controller_step(name: str, runs: int) -> list[float]:
+    """One ``compute`` of controller ``name`` (gain set 3) in closed loop on medium ground.
+
+    Only ``compute`` is timed; each run averages 50 consecutive control steps of one episode.
+    """
+    from controllers.registry import make_controller
+    from viscobal_env.sensors import exact_measurement
+
+    alpha = 0.1
+    sim = Simulator(SimConfig(stiffness_multiplier=alpha))
+    ctrl = make_controller(name, gain_index=min(3, _n_gain_sets(name, alpha) - 1), alpha=alpha, model=sim.model)
+    out = []
+    batch = 50
+    while len(out) < runs:
+        sim.reset()
+        ctrl.reset(exact_measurement(sim.time, sim.q, sim.v, sim.f, sim.df))
+        for _ in range(40):  # 2 s per episode, then restart from the initial state
+            total = 0.0
+            for _ in range(batch):
+                meas = exact_measurement(sim.time, sim.q, sim.v, sim.f, sim.df)
+                t0 = time.perf_counter()
+                tau = ctrl.compute(meas)
+                total += time.perf_counter() - t0
+                sim.step(tau)
+            out.append(total / batch)
+            if len(out) == runs:
+                break
+    return out
+
+
+def _n_gain_sets(name: str, alpha: float) -> int:
+    from controllers.registry import gain_sets
+
+    return len(gain_sets(name, alpha))
+
+
+def _controller_suite() -> dict[str, Callable[[int], list[float]]]:
+    from controllers.registry import CONTROLLERS
+
+    return {
+        f"controller_{name}_step": (lambda runs, name=name: bench_controller_step(name, runs)) for name in CONTROLLERS
+    }
+
+
 SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
     "sim": {
         "sim_control_step": bench_sim_control_step,
@@ -102,11 +146,12 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
 
 def run_suite(suite: str, runs: int = 60, as_json: bool = False, stream=None) -> list[dict]:
     """Run every benchmark of ``suite`` and print one line each (JSON objects with ``as_json``)."""
-    if suite not in SUITES:
-        raise ValueError(f"unknown benchmark suite {suite!r}; valid suites are {sorted(SUITES)}")
+    suites = {**SUITES, "controllers": _controller_suite()}
+    if suite not in suites:
+        raise ValueError(f"unknown benchmark suite {suite!r}; valid suites are {sorted(suites)}")
     stream = stream if stream is not None else sys.stdout
     results = []
-    for name, fn in SUITES[suite].items():
+    for name, fn in suites[suite].items():
         times = np.asarray(fn(runs)) * 1e6
         row = {
             "name": name,
@@ -118,5 +163,9 @@ def run_suite(suite: str, runs: int = 60, as_json: bool = False, stream=None) ->
         if as_json:
             print(json.dumps(row), file=stream, flush=True)
         else:
-            print(f"{name:<24} median {row['median_us']:>14.3f} us   p90 {row['p90_us']:>14.3f} us   runs {row['runs']}", file=stream, flush=True)
+            print(
+                f"{name:<24} median {row['median_us']:>14.3f} us   p90 {row['p90_us']:>14.3f} us   runs {row['runs']}",
+                file=stream,
+                flush=True,
+            )
     return results

@@ -1,4 +1,4 @@
-"""The ``viscobal`` command line: ``simulate`` and ``bench`` (later issues add more)."""
+"""The ``viscobal`` command line: ``simulate``, ``tune`` and ``bench``."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 
 from viscobal_env.errors import ConfigError
 
-CONTROLLER_CHOICES = ("joint-pd",)
+CONTROLLER_CHOICES = ("joint-pd", "tsid-rigid", "adm-ctrl")
 NOISE_CHOICES = ("off", "published", "paper")
 
 
@@ -21,18 +21,51 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="run one episode and write its trajectory and a plot")
-    sim.add_argument("--stiffness", default="stiff", help="soft|medium|stiff or a multiplier alpha > 0 (K = alpha 2e5 N/m); default stiff")
-    sim.add_argument("--controller", default="joint-pd", choices=CONTROLLER_CHOICES, help="controller (default joint-pd)")
+    sim.add_argument(
+        "--stiffness",
+        default="stiff",
+        help="soft|medium|stiff or a multiplier alpha > 0 (K = alpha 2e5 N/m); default stiff",
+    )
+    sim.add_argument(
+        "--controller", default="joint-pd", choices=CONTROLLER_CHOICES, help="controller (default joint-pd)"
+    )
+    sim.add_argument(
+        "--gains", type=int, default=0, metavar="INDEX", help="gain set index, 0 = largest w_u (default 0)"
+    )
+    sim.add_argument(
+        "--paper-form", action="store_true", help="TSID-Rigid as the paper writes it (momentum task, friction cones)"
+    )
     sim.add_argument("--duration", type=float, default=6.0, help="episode length [s] (default 6)")
-    sim.add_argument("--noise", default="off", choices=NOISE_CHOICES, help="sensor noise: published code values, paper Table 3, or off")
+    sim.add_argument(
+        "--noise",
+        default="off",
+        choices=NOISE_CHOICES,
+        help="sensor noise: published code values, paper Table 3, or off",
+    )
     sim.add_argument("--seed", type=int, default=0, help="seed of the noise generator (default 0)")
-    sim.add_argument("--torque-filter", type=float, default=None, metavar="HZ", help="torque low-pass cut-off [Hz] (default off; the paper's noisy runs use 30)")
-    sim.add_argument("--coulomb", default="off", choices=("off", "published", "intended"), help="joint Coulomb friction (default off)")
+    sim.add_argument(
+        "--torque-filter",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="torque low-pass cut-off [Hz] (default off; the paper's noisy runs use 30)",
+    )
+    sim.add_argument(
+        "--coulomb",
+        default="off",
+        choices=("off", "published", "intended"),
+        help="joint Coulomb friction (default off)",
+    )
     sim.add_argument("--format", default="npz", choices=("npz", "csv"), help="trajectory file format (default npz)")
     sim.add_argument("--out", default="runs/simulate", help="output directory (default runs/simulate)")
 
+    tune = sub.add_parser("tune", help="LQR gain tuning: print the gain tables and write the gain file")
+    tune.add_argument(
+        "--out", default=None, help="gain file to write (default: the packaged controllers/data/gains.json)"
+    )
+
     bench = sub.add_parser("bench", help="run benchmarks; one line per benchmark")
-    bench.add_argument("suite", choices=("sim",), help="benchmark suite")
+    bench.add_argument("suite", choices=("sim", "controllers"), help="benchmark suite")
     bench.add_argument("--json", action="store_true", help="print one JSON object per line")
     bench.add_argument("--runs", type=int, default=60, help="repetitions per benchmark (default 60)")
     return parser
@@ -46,9 +79,17 @@ def _simulate(args: argparse.Namespace) -> int:
     from viscobal_env.sim import Simulator
 
     alpha = parse_stiffness(args.stiffness)
-    config = SimConfig(stiffness_multiplier=alpha, torque_filter_cutoff_hz=args.torque_filter, joint_coulomb=args.coulomb)
+    config = SimConfig(
+        stiffness_multiplier=alpha, torque_filter_cutoff_hz=args.torque_filter, joint_coulomb=args.coulomb
+    )
     sim = Simulator(config)
-    controller = StandingJointPD(sim.model)
+    if args.controller == "joint-pd":
+        controller = StandingJointPD(sim.model)
+    else:
+        from controllers.registry import make_controller
+
+        options = {"paper_form": True} if args.paper_form else {}
+        controller = make_controller(args.controller, gain_index=args.gains, alpha=alpha, **options)
     sensors, rng = None, None
     if args.noise != "off":
         params = NoiseParams() if args.noise == "published" else NoiseParams.paper_table3()
@@ -56,6 +97,16 @@ def _simulate(args: argparse.Namespace) -> int:
         rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
     traj = run_episode(sim, controller, args.duration, sensors=sensors, rng=rng, fall=FallCriteria())
+    if traj.outcome == "completed":
+        from eval.metrics import score_run
+
+        n = traj.n_steps
+        scores = score_run(
+            traj.signals["com"][:n], traj.signals["com_jerk"][:n], traj.signals["com"][0], config.control_period, True
+        )
+        traj.metadata.update(
+            {"state_cost": scores.state_cost, "snap_cost": scores.snap_cost, "peak_jerk": scores.peak_jerk}
+        )
     wall = time.perf_counter() - t0
     traj.metadata.update({"stiffness_multiplier": alpha, "noise": args.noise, "seed": args.seed})
     out = Path(args.out)
@@ -67,7 +118,23 @@ def _simulate(args: argparse.Namespace) -> int:
         f"after {traj.t[-1]:.3f} s{' (' + traj.reason + ')' if traj.reason else ''}; "
         f"CoM drift {abs(com[-1, 0] - com[0, 0]):.4f} m; simulated in {wall:.2f} s"
     )
+    if "state_cost" in traj.metadata:
+        meta = traj.metadata
+        print(
+            f"state cost {meta['state_cost']:.4g} m, snap cost {meta['snap_cost']:.4g} m/s^4, "
+            f"peak jerk {meta['peak_jerk']:.4g} m/s^3"
+        )
     print(f"wrote {data_path} and {plot_path}")
+    return 0
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from controllers.lqr_tuning import format_tables, write_gain_file
+    from controllers.registry import GAIN_FILE
+
+    print(format_tables())
+    path = write_gain_file(args.out if args.out is not None else GAIN_FILE)
+    print(f"wrote {path}")
     return 0
 
 
@@ -77,6 +144,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "tune":
+            return _tune(args)
         if args.command == "bench":
             from viscobal_env.bench import run_suite
 

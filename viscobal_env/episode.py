@@ -17,6 +17,7 @@ import numpy as np
 
 from viscobal_env import kernels as k
 from viscobal_env._validate import check_positive
+from viscobal_env.errors import ControllerFailure
 from viscobal_env.sensors import SensorModel, exact_measurement
 from viscobal_env.sim import Simulator
 
@@ -65,7 +66,7 @@ class Trajectory:
     t: np.ndarray
     signals: dict[str, np.ndarray]
     tau: np.ndarray
-    outcome: str  # "completed", "fell" or "diverged"
+    outcome: str  # "completed", "fell", "diverged" (simulator) or "controller-failed" (e.g. QP)
     reason: str
     metadata: dict = field(default_factory=dict)
 
@@ -116,13 +117,15 @@ def run_episode(
         sim: the simulator (reset here).
         controller: any ``controllers.Controller``; it sees noisy measurements if ``sensors``.
         duration: episode length [s]; rounded to whole control periods.
-        q0, v0: initial state (defaults: ``study_initial_state``).
+        q0: initial configuration (default: ``study_initial_state``).
+        v0: initial velocity (default: ``study_initial_state``).
         sensors: noise model; None gives the controller the exact state.
         rng: generator for the sensor noise (required with ``sensors``).
         fall: stop early on a fall; None runs to the end or to divergence.
 
     Returns:
-        The ``Trajectory``; ``outcome`` says whether it completed, fell or diverged.
+        The ``Trajectory``; ``outcome`` says whether it completed, fell, diverged, or ended
+        because the controller failed (``ControllerFailure``, e.g. a QP solve).
     """
     check_positive("duration", duration, "[s]")
     if sensors is not None and rng is None:
@@ -158,9 +161,17 @@ def run_episode(
     controller.reset(measure())
     last = n
     for i in range(n):
-        tau = np.asarray(controller.compute(measure()), dtype=np.float64)
+        try:
+            tau = np.asarray(controller.compute(measure()), dtype=np.float64)
+        except ControllerFailure as exc:
+            outcome, reason, last = "controller-failed", f"{exc} at t = {sim.time:.4f} s", i
+            break
         if tau.shape != (4,) or not np.all(np.isfinite(tau)):
-            outcome, reason, last = "diverged", f"controller returned invalid torques {tau!r} at t = {sim.time:.4f} s", i
+            outcome, reason, last = (
+                "diverged",
+                f"controller returned invalid torques {tau!r} at t = {sim.time:.4f} s",
+                i,
+            )
             break
         tau_log[i] = tau
         ok = sim.step(tau)

@@ -573,7 +573,9 @@ def control_step(p, sp, x, terms):
 
 @njit(cache=True, error_model="numpy")
 def centroidal_force_terms(terms, f, df, report):
-    """Angular momentum L (kinematic) and L', L'' from the contact forces, about the CoM::
+    """Angular momentum L (kinematic) and L', L'' from the contact forces, about the CoM.
+
+    With p_i the foot positions::
 
         L'  = sum_i (p_i - c) x f_i
         L'' = sum_i (p_i' - c') x f_i + (p_i - c) x f_i'

@@ -123,7 +123,7 @@ class BipedModel:
         return self.compute(q, v, ModelTerms(), full=True)
 
     def integrate(self, q, dq) -> np.ndarray:
-        """q (+) dq on the configuration manifold (the planar joint's SE(2) update)."""
+        """Q (+) dq on the configuration manifold (the planar joint's SE(2) update)."""
         q = as_vector("q", q, NQ, "m, rad")
         dq = as_vector("dq", dq, NV, "m, rad")
         out = np.empty(NQ)

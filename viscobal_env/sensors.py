@@ -67,8 +67,11 @@ class NoiseParams:
 
     @classmethod
     def paper_table3(cls) -> NoiseParams:
-        """The paper's Table 3 values (differs from the code in sigma_fy; the gyro quantum of
-        1e-3 in the table was never applied by the code and is not modelled here either)."""
+        """The paper's Table 3 values.
+
+        They differ from the code in sigma_fy; the gyro quantum of 1e-3 in the table was never
+        applied by the code and is not modelled here either.
+        """
         return cls(force_sigma_y=1.3e-2, encoder_quantum=8.2e-5, force_quantum_y=1.8e-2, gyro_sigma=6.4e-3)
 
 

@@ -1,0 +1,70 @@
+"""Controllers by name, with their tuned gain sets loaded from the versioned gain file.
+
+The gain file ``controllers/data/gains.json`` is written by ``viscobal tune``
+(``controllers.lqr_tuning.write_gain_file``) and holds, per controller and per ground
+stiffness alpha, the study's gain sets ordered by w_u (7 each; 1 for Adm-Ctrl). For an alpha
+the file does not hold, the sets are designed on the fly by the same code.
+"""
+
+from __future__ import annotations
+
+import difflib
+from functools import lru_cache
+from pathlib import Path
+
+from controllers.adm_ctrl import AdmCtrl
+from controllers.lqr_tuning import GainSet, load_gain_file, tune_all
+from controllers.tsid_rigid import TsidRigid
+from viscobal_env._validate import check_positive
+from viscobal_env.errors import ConfigError
+from viscobal_env.model import BipedModel
+
+GAIN_FILE = Path(__file__).with_name("data") / "gains.json"
+
+#: Registered name -> (controller class, key of its gain sets in the gain file).
+CONTROLLERS: dict[str, tuple[type, str]] = {
+    "tsid-rigid": (TsidRigid, "tsid_rigid"),
+    "adm-ctrl": (AdmCtrl, "adm_ctrl"),
+}
+
+
+def check_controller_name(name: str) -> None:
+    """Raise ``ConfigError`` listing the registered names (and the closest one) if unknown."""
+    if name not in CONTROLLERS:
+        close = difflib.get_close_matches(name, list(CONTROLLERS), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(f"unknown controller {name!r}{hint}; valid names are {sorted(CONTROLLERS)}")
+
+
+@lru_cache(maxsize=1)
+def _gain_file() -> dict[str, list[GainSet]]:
+    return load_gain_file(GAIN_FILE)
+
+
+def gain_sets(name: str, alpha: float) -> list[GainSet]:
+    """The study's gain sets of controller ``name`` for ground stiffness ``alpha``, by w_u."""
+    check_controller_name(name)
+    check_positive("alpha", alpha, "[-] (K = alpha * 2e5 N/m)")
+    key = CONTROLLERS[name][1]
+    sets = [s for s in _gain_file()[key] if s.alpha == alpha]
+    return sets if sets else tune_all([alpha])[key]
+
+
+def make_controller(name: str, *, gain_index: int = 0, alpha: float = 1.0, model: BipedModel | None = None, **options):
+    """Build controller ``name`` with its gain set ``gain_index`` for stiffness ``alpha``.
+
+    Args:
+        name: one of ``CONTROLLERS``.
+        gain_index: index into ``gain_sets(name, alpha)`` (0 = the largest w_u, softest gains).
+        alpha: ground stiffness multiplier the gains are designed for.
+        model: the controller's model; a fresh ``BipedModel`` by default.
+        options: passed to the controller's constructor (e.g. ``paper_form=True``).
+
+    Raises:
+        ConfigError: unknown name, or gain_index out of range (the message gives the range).
+    """
+    sets = gain_sets(name, alpha)
+    if isinstance(gain_index, bool) or not isinstance(gain_index, int) or not 0 <= gain_index < len(sets):
+        raise ConfigError(f"gain_index for {name!r} must be an integer in [0, {len(sets) - 1}], got {gain_index!r}")
+    cls = CONTROLLERS[name][0]
+    return cls(sets[gain_index].gains, model if model is not None else BipedModel(), **options)
