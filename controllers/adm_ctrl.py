@@ -5,9 +5,7 @@ Each control step, with gains (K_p^m, K_d^m) on the momentum, K_f the admittance
 
 1. desired momentum rate:  c''_d = -K_p^m (c - c*) - K_d^m c',
    l'_d = -K_p^m I_c theta - K_d^m l,   x''_d = (m (c''_d - g), l'_d);
-2. desired forces:  f_d = argmin || X f - x''_d ||^2 + 1e-8 ||f||^2  s.t. friction cones
-   (mu = 0.3, f_z >= 10 N), with X = [[I2, I2], [-(p_z^L - c_z), p_y^L - c_y, -(p_z^R - c_z),
-   p_y^R - c_y]] from the measured foot positions p and the estimated CoM c;
+2. desired forces f_d: the friction-cone QP of ``controllers.force_distribution``;
 3. admittance (velocity form):  p'_d = -K_f (f_d - f_est);
 4. per-limb IK:  q'_cmd = argmin || Jc' q' - p'_d ||^2 + w_post^2 || q'_j + K_p^post q_j ||^2
    + 1e-8 ||q'||^2, where Jc' is Jc with its base columns zeroed (w_post = 1e-3);
@@ -22,10 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.common import F_MIN, MU, POSTURE_KP, QP_REGULARIZATION, equilibrium_torques
+from controllers.common import POSTURE_KP, QP_REGULARIZATION, equilibrium_torques
 from controllers.estimation import KinematicEstimator
+from controllers.force_distribution import ForceDistribution
 from controllers.lqr_tuning import AdmCtrlGains
-from controllers.qp import EqualityQP, InequalityQP, friction_cone_rows
+from controllers.qp import EqualityQP
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
@@ -62,16 +61,11 @@ class AdmCtrl:
         self.kd_pos = np.zeros(4)
         self.kf = np.array([self.gains.kf_y, self.gains.kf_z] * 2)
         self.f_des = np.zeros(4)
-        G, self._cone_upper = friction_cone_rows(MU, F_MIN)
-        self._G = G
-        self._force_qp = InequalityQP(np.ones((4, 4)), np.zeros((0, 4)), G)
-        self._X = np.zeros((3, 4))
-        self._X[0, 0] = self._X[0, 2] = self._X[1, 1] = self._X[1, 3] = 1.0
-        self._empty_C = np.zeros((0, 4))
-        self._empty_d = np.zeros(0)
-        self._reg4 = QP_REGULARIZATION * np.eye(4)
+        self._forces = ForceDistribution(self.model)
         self._ik_diag = (W_POSTURE_IK**2 + QP_REGULARIZATION) * np.eye(4)
         self._ik = EqualityQP(4, 0)
+        self._no_rows = np.zeros((0, 4))
+        self._no_rhs = np.zeros(0)
 
     def reset(self, meas: Measurement) -> None:
         """Joint-PD gains from diag(M0), the CoM reference, and the gravity-offset q_cmd."""
@@ -83,39 +77,18 @@ class AdmCtrl:
         self.kd_pos = self.gains.kd_bar * diag
         _, tau0 = equilibrium_torques(self.model, meas.q)
         self.q_cmd = meas.q[4:] + tau0 / self.kp_pos
-        self._force_qp.reset()
-
-    def desired_forces(self, est) -> np.ndarray:
-        """Step 2: the friction-cone QP distributing the desired momentum rate over the feet."""
-        g = self.gains
-        t = est.terms
-        m = self.model.mass
-        acc = -g.kp_mom * (est.com - self.com_ref) - g.kd_mom * est.com_vel
-        rate = np.array(
-            [
-                m * acc[0],
-                m * (acc[1] + self.model.gravity),
-                -g.kp_mom * t.robot_inertia * est.theta - g.kd_mom * est.ang_mom,
-            ]
-        )
-        X = self._X
-        pf = t.foot_pos
-        for foot in range(2):
-            X[2, 2 * foot] = -(pf[2 * foot + 1] - est.com[1])
-            X[2, 2 * foot + 1] = pf[2 * foot] - est.com[0]
-        H = X.T @ X + self._reg4
-        return self._force_qp.solve(H, -(X.T @ rate), self._empty_C, self._empty_d, self._G, self._cone_upper)
+        self._forces.reset()
 
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
         t = est.terms
-        self.f_des = self.desired_forces(est)
+        self.f_des = self._forces.solve(est, self.com_ref, self.gains.kp_mom, self.gains.kd_mom)
         foot_vel_des = -self.kf * (self.f_des - est.f)
         # Jc' has zero base columns, so the base rows of the IK normal equations reduce to
         # 1e-8 q'_base = 0: only the 4 joint columns remain (the same minimiser).
         Jj = t.Jc[:, 3:]
         H = Jj.T @ Jj + self._ik_diag
         rhs = Jj.T @ foot_vel_des - W_POSTURE_IK**2 * POSTURE_KP * meas.q[4:]
-        self.q_cmd += self.dt * self._ik.solve(H, -rhs, self._empty_C, self._empty_d)
+        self.q_cmd += self.dt * self._ik.solve(H, -rhs, self._no_rows, self._no_rhs)
         return self.kp_pos * (self.q_cmd - meas.q[4:]) - self.kd_pos * meas.v[3:]

@@ -2,7 +2,8 @@
 
 In the study's noiseless runs there is no filtering: c, c' and the angular momentum l come
 from the kinematics at the measured (q, v) and f_est = f_meas, f'_est = f'_meas
-(``KinematicEstimator``). The noisy runs put a momentum EKF here instead (a later issue).
+(``KinematicEstimator``). The noisy runs use the momentum EKF (``controllers.ekf``) instead,
+which has the same ``reset(meas)`` / ``update(meas, u) -> Estimate`` interface.
 """
 
 from __future__ import annotations
@@ -47,8 +48,8 @@ class KinematicEstimator:
     def reset(self, meas: Measurement) -> None:
         """Nothing to reset: the estimator keeps no state between steps."""
 
-    def update(self, meas: Measurement) -> Estimate:
-        """Kinematics at (q, v); forces as measured."""
+    def update(self, meas: Measurement, u: np.ndarray | None = None) -> Estimate:
+        """Kinematics at (q, v); forces as measured (``u``, the EKF's input, is not used)."""
         self.model.compute(meas.q, meas.v, self.terms, full=True)
         est = self._estimate
         est.ang_mom = self.terms.ang_mom

@@ -55,5 +55,5 @@ class StandingJointPD:
         self._tau0 = self.model.static_torques(meas.q, meas.f)
 
     def compute(self, meas: Measurement) -> np.ndarray:
-        """Tau = tau_0 + K_p (q_ref - q) - K_d v."""
+        """Return tau_0 + K_p (q_ref - q) - K_d v."""
         return self._tau0 + self._kp * (self._q_ref - meas.q[4:]) - self._kd * meas.v[3:]

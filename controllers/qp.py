@@ -267,7 +267,7 @@ class EqualityQP:
         assert H.shape == (n, n) and g.shape == (n,) and C.shape == (self.n_eq, n) and d.shape == (self.n_eq,)
         ratio = kkt_solve(H, g, C, d, self._kkt, self._solution)
         solution = self._solution
-        if not ratio >= self.pivot_min or not np.isfinite(solution).all():  # also catches NaN data
+        if not ratio >= self.pivot_min:  # the kernel returns 0 for non-finite data or solutions
             raise SolverError(
                 "kkt singular",
                 detail=f"smallest relative pivot {ratio:.3g} < pivot_min {self.pivot_min:.3g} or non-finite "
@@ -294,10 +294,11 @@ class InequalityQP:
     "maximum iterations reached". Every other OSQP status (e.g. "primal infeasible") raises,
     and so does a seed whose active set is not verified within 2 n_in + 2 corrections.
 
-    With ``warm_start=True`` a solve first tries the previous solution's active set: if its
-    exact KKT point passes the KKT check, it is the unique optimum and is returned without
-    running ADMM (``last_status`` "solved (active set reused)", ``last_iterations`` 0); in
-    closed loop the active set rarely changes between 1 ms control steps. Otherwise ADMM
+    With ``warm_start=True`` a solve first starts from the previous solution's active set and
+    corrects it (at most n_in rows): a working set whose exact KKT point passes the KKT check
+    gives the unique optimum, returned without running ADMM (``last_status`` "solved (active
+    set reused)", ``last_iterations`` 0); in closed loop the active set changes by at most a
+    row or two between 1 ms control steps. Only when that fails does ADMM run; it
     starts from the previous (exact) primal-dual solution and the step size rho that OSQP
     adapted during the previous solve. With ``warm_start=False``
     every ADMM run starts from x = y = 0 and rho = ``OSQP_SETTINGS["rho"]``. No setting
@@ -381,6 +382,7 @@ class InequalityQP:
         self._ws_x = np.zeros(n)
         self._ws_info = np.zeros(3)
         self._reuse_lower = np.zeros(self.n_in)
+        self._reuse_side = np.zeros(n_in, dtype=np.int64)
         self.active = np.zeros(n_in, dtype=np.int64)
         self.multipliers = np.zeros(m)
         self.last_status = ""
@@ -426,15 +428,18 @@ class InequalityQP:
         assert C.shape == (n_eq, self.n) and d.shape == (n_eq,)
         assert G.shape == (self.n_in, self.n) and upper.shape == (self.n_in,)
         if self.warm_start and self._has_previous:
-            # Active-set warm start: when the previous solution's active set still gives a
-            # KKT point, that point is the unique optimum and ADMM is not needed.
+            # Active-set warm start: correct the previous solution's active set a few rows at a
+            # time; a verified KKT point is the unique optimum and ADMM is not needed.
             lo = self._reuse_lower
             lo[:] = -_OSQP_INFINITY if lower is None else lower
-            x = self._verified(H, g, C, d, G, lo, upper, self.active)
+            side = self._reuse_side
+            side[:] = self.active
+            corrections, x = self._correct_active_set(H, g, C, d, G, lo, upper, side, self.n_in)
             if x is not None:
+                self.active[:] = side
                 self.last_status = "solved (active set reused)"
                 self.last_iterations = 0
-                self.last_corrections = 0
+                self.last_corrections = corrections
                 return x
         H.take(self._P_index, out=self._Px)
         self._A_dense[:n_eq] = C
@@ -466,34 +471,48 @@ class InequalityQP:
         side[:] = 0
         side[up - z < y_in] = 1
         side[z - lo < -y_in] = -1
-        for corrections in range(self.max_corrections + 1):
-            singular, add_row, drop_row = self._working_set(H, g, C, d, G, lo, up, side)
-            if singular:
-                self.reset()
-                raise SolverError(
-                    "active set not verified",
-                    self.last_iterations,
-                    f"working set {np.flatnonzero(side).tolist()}: KKT matrix singular "
-                    f"(smallest relative pivot {self._ws_info[0]:.3g})",
-                )
-            if add_row >= 0:
-                side[add_row] = 1 if self._ws_Gx(G, add_row) > up[add_row] else -1
-            elif drop_row >= 0:
-                side[drop_row] = 0
-            else:
-                self.last_corrections = corrections
-                x = self._ws_x.copy()
-                np.copyto(self._x, x)
-                np.copyto(self._y, self.multipliers)
-                self._has_previous = True
-                return x
+        corrections, x = self._correct_active_set(H, g, C, d, G, lo, up, side, self.max_corrections)
+        if x is not None:
+            self.last_corrections = corrections
+            return x
         self.reset()
+        if corrections < 0:
+            raise SolverError(
+                "active set not verified",
+                self.last_iterations,
+                f"working set {np.flatnonzero(side).tolist()}: KKT matrix singular "
+                f"(smallest relative pivot {self._ws_info[0]:.3g})",
+            )
         raise SolverError(
             "active set not verified",
             self.last_iterations,
             f"no KKT point after {self.max_corrections} active-set corrections of the ADMM "
             f"iterate (OSQP status {self.last_status!r})",
         )
+
+    def _correct_active_set(self, H, g, C, d, G, lo, up, side, max_corrections):
+        """Primal-dual active-set corrections of working set ``side`` (modified in place).
+
+        Each round solves the working set exactly; it adds the most violated inactive row or
+        drops the working-set row with the most wrong-signed multiplier, until the point passes
+        the KKT check. Returns (corrections, x) on success, (corrections, None) when the budget
+        ran out, and (-1, None) on a singular working set. The solution is kept for warm starts.
+        """
+        for corrections in range(max_corrections + 1):
+            singular, add_row, drop_row = self._working_set(H, g, C, d, G, lo, up, side)
+            if singular:
+                return -1, None
+            if add_row >= 0:
+                side[add_row] = 1 if self._ws_Gx(G, add_row) > up[add_row] else -1
+            elif drop_row >= 0:
+                side[drop_row] = 0
+            else:
+                x = self._ws_x.copy()
+                np.copyto(self._x, x)
+                np.copyto(self._y, self.multipliers)
+                self._has_previous = True
+                return corrections, x
+        return max_corrections, None
 
     def _working_set(self, H, g, C, d, G, lo, up, side):
         """Exact KKT point of working set ``side``, left in ``_ws_x`` and ``multipliers``.
@@ -504,21 +523,11 @@ class InequalityQP:
         working_set_solve(
             H, g, C, d, G, lo, up, side, KKT_TOLERANCE, self._ws_kkt, self._ws_sol, self._ws_x, self.multipliers, info
         )
-        singular = not (info[0] >= self.pivot_min and np.isfinite(self._ws_x).all())
+        singular = not info[0] >= self.pivot_min  # 0 for non-finite data or solutions
         return singular, int(info[1]), int(info[2])
 
     def _ws_Gx(self, G, row):
         return float(G[row] @ self._ws_x)
-
-    def _verified(self, H, g, C, d, G, lo, up, side):
-        """The KKT point of working set ``side`` if it is primal and dual feasible, else None."""
-        singular, add_row, drop_row = self._working_set(H, g, C, d, G, lo, up, side)
-        if singular or add_row >= 0 or drop_row >= 0:
-            return None
-        x = self._ws_x.copy()
-        np.copyto(self._x, x)
-        np.copyto(self._y, self.multipliers)
-        return x
 
     def reset(self) -> None:
         """Drop the warm-start state by setting OSQP up anew.

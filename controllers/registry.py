@@ -13,7 +13,10 @@ from functools import lru_cache
 from pathlib import Path
 
 from controllers.adm_ctrl import AdmCtrl
-from controllers.lqr_tuning import GainSet, load_gain_file, tune_all
+from controllers.ekf import MomentumEKF
+from controllers.lqr_tuning import NOMINAL_STIFFNESS, GainSet, load_gain_file, tune_all
+from controllers.tsid_adm import TsidAdm
+from controllers.tsid_flex_k import TsidFlexK
 from controllers.tsid_rigid import TsidRigid
 from viscobal_env._validate import check_positive
 from viscobal_env.errors import ConfigError
@@ -25,7 +28,11 @@ GAIN_FILE = Path(__file__).with_name("data") / "gains.json"
 CONTROLLERS: dict[str, tuple[type, str]] = {
     "tsid-rigid": (TsidRigid, "tsid_rigid"),
     "adm-ctrl": (AdmCtrl, "adm_ctrl"),
+    "tsid-adm": (TsidAdm, "tsid_adm"),
+    "tsid-flex-k": (TsidFlexK, "tsid_flex_k"),
 }
+#: Controllers that are given the nominal contact stiffness K = alpha * 2e5 N/m.
+_STIFFNESS_AWARE = (TsidAdm, TsidFlexK)
 
 
 def check_controller_name(name: str) -> None:
@@ -50,7 +57,18 @@ def gain_sets(name: str, alpha: float) -> list[GainSet]:
     return sets if sets else tune_all([alpha])[key]
 
 
-def make_controller(name: str, *, gain_index: int = 0, alpha: float = 1.0, model: BipedModel | None = None, **options):
+ESTIMATORS = ("kinematic", "ekf")
+
+
+def make_controller(
+    name: str,
+    *,
+    gain_index: int = 0,
+    alpha: float = 1.0,
+    model: BipedModel | None = None,
+    estimator: str = "kinematic",
+    **options,
+):
     """Build controller ``name`` with its gain set ``gain_index`` for stiffness ``alpha``.
 
     Args:
@@ -58,13 +76,24 @@ def make_controller(name: str, *, gain_index: int = 0, alpha: float = 1.0, model
         gain_index: index into ``gain_sets(name, alpha)`` (0 = the largest w_u, softest gains).
         alpha: ground stiffness multiplier the gains are designed for.
         model: the controller's model; a fresh ``BipedModel`` by default.
-        options: passed to the controller's constructor (e.g. ``paper_form=True``).
+        estimator: "kinematic" (estimates = measurements, the noiseless study) or "ekf" (the
+            momentum EKF with the published covariances, the noisy study).
+        options: passed to the controller's constructor (e.g. ``paper_form=True``); TSID-Adm
+            and TSID-Flex-K get ``contact_stiffness = alpha * 2e5`` N/m unless given.
 
     Raises:
-        ConfigError: unknown name, or gain_index out of range (the message gives the range).
+        ConfigError: unknown name or estimator, or gain_index out of range (the message gives
+            the range).
     """
     sets = gain_sets(name, alpha)
     if isinstance(gain_index, bool) or not isinstance(gain_index, int) or not 0 <= gain_index < len(sets):
         raise ConfigError(f"gain_index for {name!r} must be an integer in [0, {len(sets) - 1}], got {gain_index!r}")
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    model = model if model is not None else BipedModel()
+    if estimator == "ekf":
+        options["estimator"] = MomentumEKF(model)
     cls = CONTROLLERS[name][0]
-    return cls(sets[gain_index].gains, model if model is not None else BipedModel(), **options)
+    if cls in _STIFFNESS_AWARE:
+        options.setdefault("contact_stiffness", alpha * NOMINAL_STIFFNESS)
+    return cls(sets[gain_index].gains, model, **options)

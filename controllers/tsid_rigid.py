@@ -23,6 +23,7 @@ import numpy as np
 
 from controllers.common import F_MIN, MU, POSTURE_KD, POSTURE_KP, QP_REGULARIZATION
 from controllers.estimation import KinematicEstimator
+from controllers.kernels import least_squares_rows, tsid_equality_rows
 from controllers.lqr_tuning import TsidRigidGains
 from controllers.qp import EqualityQP, InequalityQP, friction_cone_rows
 from viscobal_env.model import BipedModel
@@ -60,7 +61,10 @@ class TsidRigid:
         self.com_ref = np.zeros(2)
         self._C = np.zeros((11, N_X))
         self._d = np.zeros(11)
-        self._C[4:, 11:] = -self.model.S.T
+        self._H = np.zeros((N_X, N_X))
+        self._contact_rhs = np.zeros(4)
+        self._ang_row = np.zeros((1, 7))
+        self._ang_rhs = np.zeros(1)
         self._H0 = QP_REGULARIZATION * np.eye(N_X)
         for j in range(3, 7):
             self._H0[j, j] += W_POSTURE**2
@@ -75,8 +79,8 @@ class TsidRigid:
             self._G = G
             pattern = np.ones((N_X, N_X))
             C_pattern = np.zeros((11, N_X))
-            C_pattern[:4, :7] = 1.0
-            C_pattern[4:, :] = 1.0
+            C_pattern[:7, :] = 1.0
+            C_pattern[7:, :7] = 1.0
             self._qp = InequalityQP(pattern, C_pattern, G)
         else:
             self._qp = EqualityQP(N_X, 11)
@@ -95,27 +99,20 @@ class TsidRigid:
         t = est.terms
         kp, kd = self.gains.kp, self.gains.kd
         acc_des = -kp * (est.com - self.com_ref) - kd * est.com_vel
-        # CoM task: rows J_com v' = acc_des - drift
-        J = t.J_com
-        b = acc_des - t.com_drift
-        H = self._H0.copy()
-        H[:7, :7] += J.T @ J
+        H = self._H
+        H[:] = self._H0
         g = self._g
         g[:] = 0.0
-        g[:7] = -(J.T @ b)
-        g[3:7] -= W_POSTURE**2 * (-POSTURE_KP * meas.q[4:] - POSTURE_KD * meas.v[3:])
+        least_squares_rows(t.J_com, acc_des - t.com_drift, 1.0, H, g)  # CoM task, weight 1
+        g[3:7] += W_POSTURE**2 * (POSTURE_KP * meas.q[4:] + POSTURE_KD * meas.v[3:])
         g[7:11] -= W_FORCE**2 * est.f
         if self.paper_form:
-            A = t.A_ang
-            b_ang = -kp * t.robot_inertia * est.theta - kd * est.ang_mom - t.ang_mom_drift
-            H[:7, :7] += np.outer(A, A)
-            g[:7] -= A * b_ang
+            self._ang_row[0] = t.A_ang
+            self._ang_rhs[0] = -kp * t.robot_inertia * est.theta - kd * est.ang_mom - t.ang_mom_drift
+            least_squares_rows(self._ang_row, self._ang_rhs, 1.0, H, g)
+        self._contact_rhs[:] = -t.Jc_dot_v
         C, d = self._C, self._d
-        C[:4, :7] = t.Jc
-        d[:4] = -t.Jc_dot_v
-        C[4:, :7] = t.M
-        C[4:, 7:11] = -t.Jc.T
-        d[4:] = -t.h
+        tsid_equality_rows(t.M, t.h, t.Jc, self._contact_rhs, True, C, d)
         if self.paper_form:
             x = self._qp.solve(H, g, C, d, self._G, self._cone_upper)
         else:

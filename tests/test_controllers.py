@@ -28,7 +28,7 @@ def closed_loop(name, gain_index, alpha, duration=6.0, **options):
 
 
 def test_registry_names_and_errors():
-    assert set(CONTROLLERS) == {"tsid-rigid", "adm-ctrl"}
+    assert set(CONTROLLERS) == {"tsid-rigid", "adm-ctrl", "tsid-adm", "tsid-flex-k"}
     with pytest.raises(
         ConfigError, match=r"unknown controller 'tsid_rigid' \(did you mean 'tsid-rigid'\?\); valid names are"
     ):

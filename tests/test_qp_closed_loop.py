@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from test_qp import _reference_qp
 
 import controllers.qp as qp_module
 from controllers.registry import make_controller
-from test_qp import _reference_qp
 from viscobal_env.config import SimConfig
 from viscobal_env.sensors import exact_measurement
 from viscobal_env.sim import Simulator
@@ -73,17 +73,17 @@ def test_warm_start_cuts_iterations_in_closed_loop(controller, monkeypatch):
     for warm in (True, False):
         original_init = qp_module.InequalityQP.__init__
 
-        def init(self, *args, _warm=warm, **kwargs):
+        def init(self, *args, _warm=warm, _init=original_init, **kwargs):
             kwargs["warm_start"] = _warm
-            original_init(self, *args, **kwargs)
+            _init(self, *args, **kwargs)
 
         monkeypatch.setattr(qp_module.InequalityQP, "__init__", init)
         total = 0
         original_solve = qp_module.InequalityQP.solve
 
-        def solve(self, *args, **kwargs):
+        def solve(self, *args, _solve=original_solve, **kwargs):
             nonlocal total
-            x = original_solve(self, *args, **kwargs)
+            x = _solve(self, *args, **kwargs)
             total += self.last_iterations
             return x
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from viscobal_env.config import SimConfig
 from viscobal_env.model import BipedModel, ModelTerms
+from viscobal_env.sensors import exact_measurement
 from viscobal_env.sim import Simulator, study_initial_state
 
 _STARTUP_SCRIPT = """
@@ -90,32 +91,44 @@ def bench_sim_startup_cached(runs: int) -> list[float]:
     return out
 
 
-def bench_controller_step(name: str, runs: int) -> list[float]:
+def bench_controller_step(name: str, runs: int, noisy: bool = True) -> list[float]:
     """One ``compute`` of controller ``name`` (gain set 3) in closed loop on medium ground.
 
-    Only ``compute`` is timed; each run averages 50 consecutive control steps of one episode.
+    ``noisy``: the paper's noisy configuration (sensor noise, the momentum EKF inside the
+    controller, 30 Hz torque filter, Coulomb friction), the real-time-relevant case; otherwise
+    the noiseless one (estimates = measurements). Only ``compute`` is timed, EKF update
+    included, one call per run (50 x ``runs`` consecutive control steps), so that the p90
+    shows the rare steps whose QP falls back to OSQP.
     """
-    from controllers.registry import make_controller
-    from viscobal_env.sensors import exact_measurement
+    import numpy as np
 
-    alpha = 0.1
-    sim = Simulator(SimConfig(stiffness_multiplier=alpha))
-    ctrl = make_controller(name, gain_index=min(3, _n_gain_sets(name, alpha) - 1), alpha=alpha, model=sim.model)
+    from controllers.registry import make_controller
+    from viscobal_env.scenarios import scenario
+
+    sc = scenario("medium-noisy" if noisy else "medium")
+    sim = Simulator(sc.sim_config())
+    sensors = sc.sensors(sim.model)
+    rng = np.random.default_rng(0)
+    gain_index = min(3, _n_gain_sets(name, sc.alpha) - 1)
+    ctrl = make_controller(name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=sc.estimator)
+
+    def measure():
+        if sensors is None:
+            return exact_measurement(sim.time, sim.q, sim.v, sim.f, sim.df)
+        return sensors.measure(sim.time, sim.q, sim.v, sim.f, sim.df, rng)
+
     out = []
-    batch = 50
-    while len(out) < runs:
+    calls = 50 * runs
+    while len(out) < calls:
         sim.reset()
-        ctrl.reset(exact_measurement(sim.time, sim.q, sim.v, sim.f, sim.df))
-        for _ in range(40):  # 2 s per episode, then restart from the initial state
-            total = 0.0
-            for _ in range(batch):
-                meas = exact_measurement(sim.time, sim.q, sim.v, sim.f, sim.df)
-                t0 = time.perf_counter()
-                tau = ctrl.compute(meas)
-                total += time.perf_counter() - t0
-                sim.step(tau)
-            out.append(total / batch)
-            if len(out) == runs:
+        ctrl.reset(measure())
+        for _ in range(2000):  # 2 s per episode, then restart from the initial state
+            meas = measure()
+            t0 = time.perf_counter()
+            tau = ctrl.compute(meas)
+            out.append(time.perf_counter() - t0)
+            sim.step(tau)
+            if len(out) == calls:
                 break
     return out
 
@@ -129,9 +142,13 @@ def _n_gain_sets(name: str, alpha: float) -> int:
 def _controller_suite() -> dict[str, Callable[[int], list[float]]]:
     from controllers.registry import CONTROLLERS
 
-    return {
-        f"controller_{name}_step": (lambda runs, name=name: bench_controller_step(name, runs)) for name in CONTROLLERS
-    }
+    suite = {}
+    for name in CONTROLLERS:
+        suite[f"controller_{name}_step"] = lambda runs, name=name: bench_controller_step(name, runs, noisy=True)
+        suite[f"controller_{name}_step_noiseless"] = lambda runs, name=name: bench_controller_step(
+            name, runs, noisy=False
+        )
+    return suite
 
 
 SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
