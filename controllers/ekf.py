@@ -713,6 +713,11 @@ class MomentumEKF:
 
     # ---- inspection -----------------------------------------------------------------------------
     @property
+    def latest(self) -> Estimate:
+        """The estimate of the latest ``update``."""
+        return self._estimate
+
+    @property
     def state(self) -> np.ndarray:
         """Copy of the posterior state s (13,) [m, m/s, kg m^2/s, N, N/s]."""
         return self._x.copy()

@@ -45,6 +45,11 @@ class KinematicEstimator:
         self.terms = ModelTerms()
         self._estimate = Estimate(self.terms, self.terms.com, self.terms.com_vel, 0.0, np.zeros(4), np.zeros(4), 0.0)
 
+    @property
+    def latest(self) -> Estimate:
+        """The estimate of the latest ``update``."""
+        return self._estimate
+
     def reset(self, meas: Measurement) -> None:
         """Nothing to reset: the estimator keeps no state between steps."""
 

@@ -122,3 +122,14 @@ def test_scenarios_switch_noise_filter_and_friction_together():
     assert len(SCENARIOS) == 9
     with pytest.raises(ValueError, match="unknown scenario 'squishy'"):
         scenario("squishy")
+
+
+@pytest.mark.parametrize("name", ["adm-ctrl", "tsid-adm", "tsid-flex-k"])
+def test_ekf_tracks_forces_in_noisy_closed_loop_on_soft_ground(name):
+    """Soft noisy ground, 2 s: estimates stay finite and f' is far better than the raw
+    measurement (sigma 1000 N/s); f stays within a few newtons (README has the table)."""
+    from eval.estimation import ekf_tracking_errors
+
+    report = ekf_tracking_errors(name, "soft-noisy", gain_index=0 if name == "adm-ctrl" else 3)
+    assert report["steps"] == 2000 and report["all_finite"], report
+    assert report["rms_df"] < 200.0 and report["rms_f"] < 3.0, report
