@@ -151,6 +151,24 @@ def _controller_suite() -> dict[str, Callable[[int], list[float]]]:
     return suite
 
 
+def bench_grid_single_seed(runs: int) -> list[float]:
+    """Wall time of the whole single-seed Figure-6 grid (132 runs), local backend, all CPUs."""
+    import os
+    import tempfile
+
+    from eval.grid import build_grid
+    from eval.runner import run_grid
+
+    specs = build_grid((0,), include_figure8=False)
+    out = []
+    for _ in range(max(1, runs // 60)):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            run_grid(specs, tmp, jobs=os.cpu_count() or 1, progress=False)
+            out.append(time.perf_counter() - t0)
+    return out
+
+
 SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
     "sim": {
         "sim_control_step": bench_sim_control_step,
@@ -158,6 +176,7 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
         "sim_episode_6s": bench_sim_episode_6s,
         "sim_startup_cached": bench_sim_startup_cached,
     },
+    "grid": {"grid_single_seed_132": bench_grid_single_seed},
 }
 
 

@@ -1,4 +1,4 @@
-"""The ``viscobal`` command line: ``simulate``, ``tune`` and ``bench``."""
+"""The ``viscobal`` command line: ``reproduce``, ``simulate``, ``tune`` and ``bench``."""
 
 from __future__ import annotations
 
@@ -19,6 +19,17 @@ NOISE_CHOICES = ("off", "published", "paper")
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="viscobal", description="Balance control on visco-elastic ground.")
     sub = parser.add_subparsers(dest="command", required=True)
+
+    rep = sub.add_parser("reproduce", help="rerun the paper's comparison; write results.csv, figures, REPORT.md")
+    rep.add_argument("--out", default="results", help="output directory (default results); cached runs are reused")
+    rep.add_argument("--quick", action="store_true", help="a small subset (gain sets 0, 3, 6; one seed) for CI")
+    rep.add_argument("--seeds", type=int, default=5, help="noise seeds per noisy cell (default 5)")
+    rep.add_argument("--jobs", type=int, default=None, help="worker processes (default: all CPUs)")
+    rep.add_argument("--backend", default="local", choices=("local", "dask"), help="where runs execute (default local)")
+    rep.add_argument("--address", default=None, help="Dask scheduler tcp://HOST:PORT (default: a local cluster)")
+    rep.add_argument(
+        "--sensitivity", action="store_true", help="also rerun TSID-Rigid over the model-parameter variants"
+    )
 
     sim = sub.add_parser("simulate", help="run one episode and write its trajectory and a plot")
     sim.add_argument(
@@ -65,7 +76,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
 
     bench = sub.add_parser("bench", help="run benchmarks; one line per benchmark")
-    bench.add_argument("suite", choices=("sim", "controllers"), help="benchmark suite")
+    bench.add_argument("suite", choices=("sim", "controllers", "grid"), help="benchmark suite")
     bench.add_argument("--json", action="store_true", help="print one JSON object per line")
     bench.add_argument("--runs", type=int, default=60, help="repetitions per benchmark (default 60)")
     return parser
@@ -128,6 +139,21 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    from eval.reproduce import reproduce
+
+    if args.seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
+    result = reproduce(
+        args.out, quick=args.quick, seeds=args.seeds, jobs=args.jobs, backend=args.backend, address=args.address,
+        sensitivity=args.sensitivity,
+    )  # fmt: skip
+    print(f"{result['runs']} runs ({result['new_runs']} new) in {result['wall_s']:.1f} s; wrote {result['report']}")
+    for missing in result["missing"]:
+        print(f"not drawn: {missing}")
+    return 0
+
+
 def _tune(args: argparse.Namespace) -> int:
     from controllers.lqr_tuning import format_tables, write_gain_file
     from controllers.registry import GAIN_FILE
@@ -144,6 +170,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
         if args.command == "tune":
             return _tune(args)
         if args.command == "bench":

@@ -61,11 +61,12 @@ class FallCriteria:
 
 @dataclass
 class Trajectory:
-    """One episode's log (arrays of N + 1 samples, ``tau`` of N) and how it ended."""
+    """One episode's log (arrays of N + 1 samples, ``tau`` and ``controller_log`` of N) and how it ended."""
 
     t: np.ndarray
     signals: dict[str, np.ndarray]
     tau: np.ndarray
+    controller_log: dict[str, np.ndarray]
     outcome: str  # "completed", "fell", "diverged" (simulator) or "controller-failed" (e.g. QP)
     reason: str
     metadata: dict = field(default_factory=dict)
@@ -110,6 +111,7 @@ def run_episode(
     sensors: SensorModel | None = None,
     rng: np.random.Generator | None = None,
     fall: FallCriteria | None = None,
+    controller_signals: tuple[str, ...] = (),
 ) -> Trajectory:
     """Reset ``sim`` (default: the study's initial state) and run ``controller`` for ``duration``.
 
@@ -122,6 +124,9 @@ def run_episode(
         sensors: noise model; None gives the controller the exact state.
         rng: generator for the sensor noise (required with ``sensors``).
         fall: stop early on a fall; None runs to the end or to divergence.
+        controller_signals: names of controller attributes (arrays) to log after each
+            ``compute``, e.g. ``("f_des",)`` for the desired forces of Adm-Ctrl and TSID-Adm;
+            they appear in ``Trajectory.controller_log`` with one row per control step.
 
     Returns:
         The ``Trajectory``; ``outcome`` says whether it completed, fell, diverged, or ended
@@ -135,6 +140,7 @@ def run_episode(
     t = np.zeros(n + 1)
     logs = {name: np.zeros((n + 1, len(cols))) for name, (cols, _) in SIGNALS.items()}
     tau_log = np.zeros((n, 4))
+    ctrl_logs = {name: None for name in controller_signals}
     outcome, reason = "completed", ""
     rep = sim.report
 
@@ -174,6 +180,11 @@ def run_episode(
             )
             break
         tau_log[i] = tau
+        for name in controller_signals:
+            value = np.asarray(getattr(controller, name), dtype=np.float64)
+            if ctrl_logs[name] is None:
+                ctrl_logs[name] = np.zeros((n, *value.shape))
+            ctrl_logs[name][i] = value
         ok = sim.step(tau)
         record(i + 1)
         if not ok:
@@ -188,6 +199,7 @@ def run_episode(
         t=t[:n_samples],
         signals={name: arr[:n_samples] for name, arr in logs.items()},
         tau=tau_log[: min(last, n)],
+        controller_log={k: v[: min(last, n)] for k, v in ctrl_logs.items() if v is not None},
         outcome=outcome,
         reason=reason,
         metadata={

@@ -1,0 +1,155 @@
+"""From result rows to the paper's comparison: per-point aggregates, Pareto fronts, stability table.
+
+A *point* is one controller at one gain set in one cell (scenario). Noiseless cells have one
+run per point; noisy cells one run per seed. A noisy point counts as stable when it is stable
+for every seed, and its costs are the means over the seeds (with their standard deviations);
+``stable_seeds`` says for how many seeds it was stable. Pareto optimality (reference-facts
+6.5): a stable point is optimal unless another stable point of any controller in the same
+cell has both a strictly lower state cost and a strictly lower snap cost.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+
+from eval.grid import CONTROLLER_ORDER
+
+
+@dataclass(frozen=True)
+class Point:
+    """One controller x gain set in one cell, aggregated over seeds."""
+
+    scenario: str
+    controller: str
+    gain_index: int
+    w_u: float
+    seeds: int
+    stable_seeds: int
+    state_cost: float  # mean over seeds [m] (NaN unless stable in every seed)
+    snap_cost: float  # mean over seeds [m/s^4]
+    state_cost_std: float
+    snap_cost_std: float
+    peak_jerk: float  # mean over seeds [m/s^3]
+
+    @property
+    def stable(self) -> bool:
+        """Stable for every seed."""
+        return self.stable_seeds == self.seeds
+
+
+def aggregate(rows) -> list[Point]:
+    """Points of every (scenario, controller, gain set) in ``rows``, in first-seen order."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for row in rows:
+        groups[(row["scenario"], row["controller"], row["gain_index"])].append(row)
+    points = []
+    for (scn, ctrl, gain), runs in groups.items():
+        stable = [r for r in runs if r["stable"]]
+        all_stable = len(stable) == len(runs)
+
+        def stat(key, fn, runs=runs, ok=all_stable):
+            return float(fn([r[key] for r in runs])) if ok else float("nan")
+
+        points.append(
+            Point(
+                scenario=scn,
+                controller=ctrl,
+                gain_index=gain,
+                w_u=float(runs[0]["w_u"]),
+                seeds=len(runs),
+                stable_seeds=len(stable),
+                state_cost=stat("state_cost", np.mean),
+                snap_cost=stat("snap_cost", np.mean),
+                state_cost_std=stat("state_cost", np.std),
+                snap_cost_std=stat("snap_cost", np.std),
+                peak_jerk=stat("peak_jerk", np.mean),
+            )
+        )
+    return points
+
+
+def pareto_optimal(points: list[Point]) -> set[tuple[str, str, int]]:
+    """Keys (scenario, controller, gain_index) of the Pareto-optimal points, per cell."""
+    optimal = set()
+    by_cell: dict[str, list[Point]] = defaultdict(list)
+    for p in points:
+        if p.stable:
+            by_cell[p.scenario].append(p)
+    for cell_points in by_cell.values():
+        for p in cell_points:
+            dominated = any(
+                o.state_cost < p.state_cost and o.snap_cost < p.snap_cost for o in cell_points if o is not p
+            )
+            if not dominated:
+                optimal.add((p.scenario, p.controller, p.gain_index))
+    return optimal
+
+
+@dataclass(frozen=True)
+class PaperCount:
+    """The paper's statement about a cell x controller, as a range of stable gain sets."""
+
+    text: str
+    low: int
+    high: int
+
+    def agrees(self, count: int) -> bool:
+        """Whether a measured count of stable gain sets is consistent with the statement."""
+        return self.low <= count <= self.high
+
+
+def _pc(text, low, high=None):
+    return PaperCount(text, low, low if high is None else high)
+
+
+#: reference-facts section 7, read as ranges of stable gain sets (out of 7, Adm-Ctrl out of 1).
+PAPER_STABILITY: dict[tuple[str, str], PaperCount] = {
+    ("soft", "tsid-rigid"): _pc("1/7", 1),
+    ("soft", "adm-ctrl"): _pc("1/1", 1),
+    ("soft", "tsid-adm"): _pc("7/7 (implied)", 7),
+    ("soft", "tsid-flex-k"): _pc("7/7 (implied)", 7),
+    ("medium", "tsid-rigid"): _pc("5/7", 5),
+    ("medium", "adm-ctrl"): _pc("1/1", 1),
+    ("medium", "tsid-adm"): _pc("good (7/7)", 7),
+    ("medium", "tsid-flex-k"): _pc("good (7/7)", 7),
+    ("stiff", "tsid-rigid"): _pc("7/7", 7),
+    ("stiff", "adm-ctrl"): _pc("1/1", 1),
+    ("stiff", "tsid-adm"): _pc("3/7 (4 unstable)", 3),
+    ("stiff", "tsid-flex-k"): _pc("5/7 (2 unstable)", 5),
+    ("soft-noisy", "tsid-rigid"): _pc("3/7", 3),
+    ("soft-noisy", "adm-ctrl"): _pc("1/1", 1),
+    ("soft-noisy", "tsid-adm"): _pc("stable, count not given (>= 5)", 5, 7),
+    ("soft-noisy", "tsid-flex-k"): _pc("stable, count not given (>= 5)", 5, 7),
+    ("medium-noisy", "tsid-rigid"): _pc("most (4-7)", 4, 7),
+    ("medium-noisy", "adm-ctrl"): _pc("1/1", 1),
+    ("medium-noisy", "tsid-adm"): _pc("unstable for low gains (1-6)", 1, 6),
+    ("medium-noisy", "tsid-flex-k"): _pc("0/7", 0),
+    ("stiff-noisy", "tsid-rigid"): _pc("stable (6-7)", 6, 7),
+    ("stiff-noisy", "adm-ctrl"): _pc("1/1", 1),
+    ("stiff-noisy", "tsid-adm"): _pc("0/7", 0),
+    ("stiff-noisy", "tsid-flex-k"): _pc("0/7", 0),
+}
+#: Figure 8 is relative: without Coulomb friction TSID-Rigid has fewer stable sets than with it,
+#: and TSID-Adm / TSID-Flex-K do better (lower snap); ``eval.report`` checks it against the
+#: measured soft-noisy cell.
+
+
+def stability_table(points: list[Point]) -> dict[tuple[str, str], dict]:
+    """Per (cell, controller): stable sets (all seeds), sets stable for some seed, total sets."""
+    table: dict[tuple[str, str], dict] = {}
+    for p in points:
+        entry = table.setdefault((p.scenario, p.controller), {"stable": 0, "some_seed": 0, "sets": 0, "unstable": []})
+        entry["sets"] += 1
+        entry["stable"] += p.stable
+        entry["some_seed"] += p.stable_seeds > 0
+        if not p.stable:
+            entry["unstable"].append(p.gain_index)
+    return table
+
+
+def controller_rank(name: str) -> int:
+    """Display order of the controllers."""
+    return CONTROLLER_ORDER.index(name)

@@ -1,0 +1,123 @@
+"""REPORT.md: the reproduced stability table beside the paper's, Pareto fronts, deviations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from eval.analysis import PAPER_STABILITY, Point, pareto_optimal, stability_table
+from eval.grid import CONTROLLER_ORDER, FIGURE6_CELLS, FIGURE8_CELL
+from eval.runner import atomic_write
+
+LABELS = {"tsid-rigid": "TSID-Rigid", "adm-ctrl": "Adm-Ctrl", "tsid-adm": "TSID-Adm", "tsid-flex-k": "TSID-Flex-K"}
+
+#: Deviations investigated so far (evidence in README and the tests named here).
+KNOWN_DEVIATIONS = [
+    (
+        "Where TSID-Rigid's count differs by one from the paper's, its failing sets fail by divergence "
+        "(legs folding, knees running away), as the published runs crashed in quadprog; the boundary "
+        "between stable and unstable gain sets depends on the inertial parameters that are not public "
+        "(reference-facts 1.4), see the sensitivity section below when present."
+    ),
+    (
+        "TSID-Flex-K's snap costs on soft noiseless ground are 1.7-4.8x its linear-model expectation "
+        "(the state costs agree within 2 %): the contact damping B adds -B p'' to the force derivative "
+        "the controller models, so the jump of the commanded snap at t = 0 becomes a one-sample snap "
+        "impulse (test_flex_k_costs_follow_the_linear_model_on_soft_ground; with B = 0 both costs agree "
+        "within 7 %)."
+    ),
+]
+
+
+def _stability_rows(points: list[Point]) -> tuple[list[str], list[str]]:
+    table = stability_table(points)
+    lines = [
+        "| cell | " + " | ".join(LABELS[c] for c in CONTROLLER_ORDER) + " |",
+        "|---|" + "---|" * len(CONTROLLER_ORDER),
+    ]
+    mismatches = []
+    for cell in list(FIGURE6_CELLS) + [FIGURE8_CELL]:
+        cells = []
+        for ctrl in CONTROLLER_ORDER:
+            entry = table.get((cell, ctrl))
+            if entry is None:
+                cells.append("–")
+                continue
+            paper = PAPER_STABILITY.get((cell, ctrl))
+            text = f"{entry['stable']}/{entry['sets']}"
+            if entry["some_seed"] != entry["stable"]:
+                text += f" ({entry['some_seed']} for some seed)"
+            if paper is not None:
+                ok = paper.agrees(entry["stable"]) if entry["sets"] == (1 if ctrl == "adm-ctrl" else 7) else None
+                mark = "" if ok is None else (" ✓" if ok else " ✗")
+                text += f" · paper {paper.text}{mark}"
+                if ok is False:
+                    mismatches.append(f"{cell} / {LABELS[ctrl]}: {entry['stable']} stable vs paper {paper.text}")
+            cells.append(text)
+        lines.append(f"| {cell} | " + " | ".join(cells) + " |")
+    return lines, mismatches
+
+
+def _figure8_lines(points: list[Point]) -> list[str]:
+    table = stability_table(points)
+    with_c, without_c = table.get(("soft-noisy", "tsid-rigid")), table.get((FIGURE8_CELL, "tsid-rigid"))
+    if with_c is None or without_c is None:
+        return ["Figure 8 cell not run."]
+    mark = "✓" if without_c["stable"] < with_c["stable"] else "✗"
+    lines = [
+        f"- TSID-Rigid stable sets without / with Coulomb friction: {without_c['stable']} / {with_c['stable']} "
+        f"(paper: fewer without, Coulomb 'helps stabilizing'): {mark}",
+    ]
+    for ctrl in ("tsid-adm", "tsid-flex-k"):
+        pairs = {}
+        for p in points:
+            if p.controller == ctrl and p.scenario in ("soft-noisy", FIGURE8_CELL) and p.stable:
+                pairs.setdefault(p.gain_index, {})[p.scenario] = p.snap_cost
+        better = sum(1 for v in pairs.values() if len(v) == 2 and v[FIGURE8_CELL] < v["soft-noisy"])
+        total = sum(1 for v in pairs.values() if len(v) == 2)
+        lines.append(
+            f"- {LABELS[ctrl]}: lower snap cost without Coulomb friction for {better} of {total} gain sets "
+            "(paper: Coulomb friction causes most of their degradation)"
+        )
+    return lines
+
+
+def write_report(
+    path: str | Path, points: list[Point], *, figures: list[str], missing: list[str], header: list[str],
+    sensitivity: list[str] | None = None,
+) -> Path:  # fmt: skip
+    """Write REPORT.md next to the results."""
+    stability, mismatches = _stability_rows(points)
+    optimal = pareto_optimal(points)
+    lines = ["# viscobal reproduction of Flayols et al. (2021), Figure 6 and Tests A-D", "", *header, ""]
+    lines += [
+        "## Stable gain sets per cell",
+        "",
+        "A noisy point is stable when it is stable for every seed (QP solved, finite, state cost",
+        "<= 0.07 m); ✓/✗ compare with the paper's statement (reference-facts §7).",
+        "",
+        *stability,
+        "",
+        "## Pareto-optimal points per cell",
+        "",
+    ]
+    for cell in list(FIGURE6_CELLS) + [FIGURE8_CELL]:
+        members = sorted(
+            (p for p in points if (p.scenario, p.controller, p.gain_index) in optimal), key=lambda p: p.state_cost
+        )
+        members = [p for p in members if p.scenario == cell]
+        if not members:
+            continue
+        text = ", ".join(f"{LABELS[p.controller]} #{p.gain_index}" for p in members)
+        lines.append(f"- **{cell}** ({len(members)}): {text}")
+    lines += ["", "## Figure 8: soft noisy ground without Coulomb friction", "", *_figure8_lines(points), ""]
+    lines += ["## Deviations from the paper", ""]
+    lines += [f"- Stability count differs: {m}." for m in mismatches] or ["- No stability count differs."]
+    lines += [f"- {d}" for d in KNOWN_DEVIATIONS]
+    if sensitivity:
+        lines += ["", "## Sensitivity to the proposed model parameters", "", *sensitivity]
+    lines += ["", "## Figures", ""] + [f"- [{Path(f).name}](figures/{Path(f).name})" for f in figures]
+    if missing:
+        lines += ["", "Not drawn (their runs are not in these results):", ""] + [f"- {m}" for m in missing]
+    text = "\n".join(lines) + "\n"
+    atomic_write(Path(path), lambda fh: fh.write(text.encode()))
+    return Path(path)

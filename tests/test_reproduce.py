@@ -1,0 +1,113 @@
+"""The reproduction harness: metrics, Pareto fronts, caching, backends, interruption."""
+
+import filecmp
+import math
+
+import numpy as np
+import pytest
+
+from eval.analysis import Point, aggregate, pareto_optimal
+from eval.grid import RunSpec, build_grid
+from eval.metrics import UNSTABLE_STATE_COST, score_run, snap_cost, state_cost
+from eval.runner import read_results_csv, read_run, run_grid
+from viscobal_env.cli import main
+
+SMALL = [
+    RunSpec("soft", "tsid-flex-k", 2, 0, 0.3),
+    RunSpec("medium-noisy", "tsid-adm", 3, 1, 0.3),
+    RunSpec("stiff-noisy", "adm-ctrl", 0, 2, 0.3),
+    RunSpec("soft", "tsid-rigid", 6, 0, 0.3),
+]
+
+
+def test_costs_are_rms_values_over_time():
+    dt, n = 1e-3, 6000
+    t = np.arange(n) * dt
+    com = np.stack([0.01 * np.sin(2 * np.pi * t), np.zeros(n)], axis=1)
+    assert state_cost(com, np.zeros(2), dt) == pytest.approx(0.01 / math.sqrt(2), rel=1e-6)
+    jerk = np.stack([t, 2 * t], axis=1)  # constant snap (1, 2), zero at the last sample
+    assert snap_cost(jerk, dt) == pytest.approx(math.sqrt(5 * (n - 1) / n), rel=1e-9)
+    far = com + np.array([1.0, 0.0])
+    scores = score_run(far, jerk, np.zeros(2), dt, True)
+    assert not scores.stable and f"> {UNSTABLE_STATE_COST}" in scores.reason
+
+
+def test_pareto_front_and_seed_aggregation():
+    def point(ctrl, gain, state, snap, stable_seeds=1):
+        return Point("c", ctrl, gain, 1.0, 1, stable_seeds, state, snap, 0.0, 0.0, 0.0)
+
+    pts = [point("a", 0, 1.0, 5.0), point("a", 1, 2.0, 2.0), point("b", 0, 3.0, 1.0), point("b", 1, 2.5, 2.5)]
+    assert pareto_optimal(pts) == {("c", "a", 0), ("c", "a", 1), ("c", "b", 0)}
+    rows = [
+        {"scenario": "s", "controller": "x", "gain_index": 0, "w_u": 1.0, "stable": st, "state_cost": sc,
+         "snap_cost": 10 * sc, "peak_jerk": 1.0} for st, sc in ((True, 1.0), (True, 3.0))
+    ]  # fmt: skip
+    (p,) = aggregate(rows)
+    assert p.stable and p.state_cost == 2.0 and p.snap_cost == 20.0 and p.state_cost_std == 1.0
+    rows[1]["stable"] = False
+    (p,) = aggregate(rows)
+    assert not p.stable and p.stable_seeds == 1 and math.isnan(p.state_cost)
+
+
+def test_grid_sizes():
+    assert len(build_grid((0,), include_figure8=False)) == 132
+    assert len(build_grid()) == 66 + 5 * 66 + 5 * 22
+    assert len(build_grid(quick=True)) == 60
+
+
+def test_dask_backend_gives_the_same_bits_as_local(tmp_path):
+    pytest.importorskip("distributed")
+    local = run_grid(SMALL, tmp_path / "local", jobs=2, backend="local", progress=False)
+    dask = run_grid(SMALL, tmp_path / "dask", jobs=2, backend="dask", progress=False)
+    assert local == dask
+    assert filecmp.cmp(tmp_path / "local" / "results.csv", tmp_path / "dask" / "results.csv", shallow=False)
+    for spec in SMALL:
+        _, a = read_run(tmp_path / "local", spec)
+        _, b = read_run(tmp_path / "dask", spec)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_interrupted_sweep_resumes_to_the_same_results(tmp_path):
+    straight = run_grid(SMALL, tmp_path / "straight", jobs=1, progress=False)
+    done = []
+
+    def interrupt(spec):
+        done.append(spec)
+        if len(done) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_grid(SMALL, tmp_path / "resumed", jobs=1, progress=False, on_result=interrupt)
+    cache = tmp_path / "resumed" / "runs"
+    assert sorted(p.name for p in cache.iterdir()) == sorted(f"{s.run_id}.npz" for s in done)  # no temp files
+    assert not (tmp_path / "resumed" / "results.csv").exists()
+    resumed = run_grid(SMALL, tmp_path / "resumed", jobs=2, progress=False)
+    assert resumed == straight
+    assert filecmp.cmp(tmp_path / "straight" / "results.csv", tmp_path / "resumed" / "results.csv", shallow=False)
+    assert read_results_csv(tmp_path / "resumed" / "results.csv")[0]["controller"] == "tsid-flex-k"
+
+
+def test_bad_backend_arguments(tmp_path):
+    with pytest.raises(ValueError, match="backend must be one of"):
+        run_grid(SMALL, tmp_path, backend="ray")
+    with pytest.raises(ValueError, match="only meaningful with --backend dask"):
+        run_grid(SMALL, tmp_path, address="tcp://127.0.0.1:8786")
+    with pytest.raises(ValueError, match="jobs must be an integer >= 1"):
+        run_grid(SMALL, tmp_path, jobs=0)
+
+
+def test_reproduce_quick_writes_results_figures_and_report(tmp_path, capsys):
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--jobs", "2"]) == 0
+    rows = read_results_csv(tmp_path / "results.csv")
+    assert len(rows) == 60
+    expected = {"controller", "gain_index", "w_u", "alpha", "noisy", "coulomb", "seed", "stable", "state_cost",
+                "snap_cost", "peak_jerk"}  # fmt: skip
+    assert expected <= set(rows[0])
+    assert (tmp_path / "figures" / "figure6.png").stat().st_size > 20_000
+    report = (tmp_path / "REPORT.md").read_text()
+    assert "| soft |" in report and "Pareto-optimal points" in report
+    out = capsys.readouterr().out
+    assert "60 runs (60 new)" in out
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--jobs", "2"]) == 0
+    assert "60 runs (0 new)" in capsys.readouterr().out  # the cache is reused
