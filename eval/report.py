@@ -109,6 +109,13 @@ def write_report(
             continue
         text = ", ".join(f"{LABELS[p.controller]} #{p.gain_index}" for p in members)
         lines.append(f"- **{cell}** ({len(members)}): {text}")
+    medium_noisy = [
+        p for p in points if p.scenario == "medium-noisy" and (p.scenario, p.controller, p.gain_index) in optimal
+    ]
+    if medium_noisy:
+        counts = {c: sum(p.controller == c for p in medium_noisy) for c in CONTROLLER_ORDER}
+        text = ", ".join(f"{n} {LABELS[c]}" for c, n in counts.items() if n)
+        lines += ["", f"Paper, medium noisy: 7 Pareto-optimal points, 4 TSID-Rigid + 3 TSID-Adm; here: {text}."]
     lines += ["", "## Figure 8: soft noisy ground without Coulomb friction", "", *_figure8_lines(points), ""]
     lines += ["## Deviations from the paper", ""]
     lines += [f"- Stability count differs: {m}." for m in mismatches] or ["- No stability count differs."]

@@ -81,4 +81,13 @@ def sensitivity_lines(table: dict) -> list[str]:
                      for ctrl, e in by_cell.get(cell, {}).items()]  # fmt: skip
             row.append("; ".join(parts))
         lines.append(f"| {variant} | " + " | ".join(row) + " |")
+    lines.append("")
+    for cell in cells:
+        ctrls = sorted({ctrl for by_cell in table.values() for ctrl in by_cell.get(cell, {})})
+        for ctrl in ctrls:
+            counts = [len(by_cell[cell][ctrl]["stable"]) for by_cell in table.values() if ctrl in by_cell.get(cell, {})]
+            lines.append(
+                f"- {ctrl} on {cell} ground: {min(counts)} to {max(counts)} stable gain sets across the variants, "
+                "i.e. the count is not determined by the public data to better than this range."
+            )
     return lines
