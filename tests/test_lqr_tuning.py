@@ -94,7 +94,7 @@ def test_flex_k_gains_match_python_control_directly(w_u):
     np.testing.assert_allclose(lt.lqr_gains(4, w_u=w_u), np.asarray(k).ravel(), rtol=1e-12)
 
 
-@pytest.mark.parametrize(("w_u", "expected"), zip(lt.TSID_RIGID_WU, RIGID_TABLE, strict=True))
+@pytest.mark.parametrize(("w_u", "expected"), list(zip(lt.TSID_RIGID_WU, RIGID_TABLE, strict=True)))
 def test_tsid_rigid_gains_match_table(w_u, expected):
     gains = lt.design_tsid_rigid(w_u)
     np.testing.assert_allclose([gains.kp, gains.kd], expected, rtol=RTOL_4_DIGITS)
