@@ -1,1 +1,1 @@
-"""Agents: learned policies and controller adapters behind one predict interface (coming issues)."""
+"""Agents: the model-based controllers behind SB3's predict interface (learned agents come next)."""

@@ -7,4 +7,41 @@ from viscobal_env.sim import Simulator, study_initial_state
 
 __version__ = "0.1.0"
 
-__all__ = ["BipedModel", "BipedParams", "ModelTerms", "SimConfig", "Simulator", "study_initial_state", "__version__"]
+ENV_ID = "VisoElasticBalance-v0"
+ENV_ALIAS = "ViscoElasticBalance-v0"
+RESIDUAL_ENV_ID = "VisoElasticBalanceResidual-v0"
+MAX_EPISODE_STEPS = 6000  # 6 s of 1 ms control steps
+
+
+def _register() -> None:
+    from gymnasium.envs.registration import register, registry
+
+    for env_id in (ENV_ID, ENV_ALIAS):
+        if env_id not in registry:
+            register(
+                id=env_id,
+                entry_point="viscobal_env.biped_env:VisoElasticBalanceEnv",
+                max_episode_steps=MAX_EPISODE_STEPS,
+            )
+    if RESIDUAL_ENV_ID not in registry:
+        register(
+            id=RESIDUAL_ENV_ID,
+            entry_point="viscobal_env.residual:VisoElasticBalanceResidualEnv",
+            max_episode_steps=MAX_EPISODE_STEPS,
+        )
+
+
+_register()
+
+__all__ = [
+    "ENV_ALIAS",
+    "ENV_ID",
+    "RESIDUAL_ENV_ID",
+    "BipedModel",
+    "BipedParams",
+    "ModelTerms",
+    "SimConfig",
+    "Simulator",
+    "__version__",
+    "study_initial_state",
+]

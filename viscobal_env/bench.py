@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from viscobal_env.config import SimConfig
+from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel, ModelTerms
 from viscobal_env.sensors import exact_measurement
 from viscobal_env.sim import Simulator, study_initial_state
@@ -169,6 +170,63 @@ def bench_grid_single_seed(runs: int) -> list[float]:
     return out
 
 
+def _env_step_times(env, action_fn, calls: int) -> list[float]:
+    out = []
+    obs, _ = env.reset(seed=0)
+    start = True
+    while len(out) < calls:
+        t0 = time.perf_counter()
+        action = action_fn(obs, start)
+        obs, _, terminated, truncated, _ = env.step(action)
+        out.append(time.perf_counter() - t0)
+        start = terminated or truncated
+        if start:
+            obs, _ = env.reset()
+    return out
+
+
+def bench_env_step(runs: int) -> list[float]:
+    """One ``VisoElasticBalance-v0`` step with a constant action (no controller), stiff ground."""
+    import gymnasium as gym
+    import numpy as np
+
+    import viscobal_env  # noqa: F401  (registers the ids)
+
+    env = gym.make("VisoElasticBalance-v0", stiffness_range=(1.0, 1.0))
+    action = np.zeros(4, dtype=np.float32)
+    action[[1, 3]] = -214.5 / 1500.0  # about the static knee torque
+    return _env_step_times(env, lambda obs, start: action, 50 * runs)
+
+
+def bench_env_step_tsid_adm(runs: int) -> list[float]:
+    """One env step plus the TSID-Adm policy's ``predict`` (gain set 2), medium ground."""
+    import gymnasium as gym
+    import numpy as np
+
+    import viscobal_env  # noqa: F401
+    from agents.controller_policy import ControllerPolicy
+
+    env = gym.make("VisoElasticBalance-v0", stiffness_range=(0.1, 0.1))
+    policy = ControllerPolicy("tsid-adm", 2)
+    return _env_step_times(env, lambda obs, start: policy.predict(obs, episode_start=np.array([start]))[0], 50 * runs)
+
+
+def bench_hopper_v5_step(runs: int) -> list[float]:
+    """Gymnasium's MuJoCo Hopper-v5 step with a zero action, for comparison.
+
+    Needs ``pip install -e ".[bench]"`` (mujoco, imageio); raises ConfigError saying so otherwise.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    try:
+        env = gym.make("Hopper-v5")
+    except (ImportError, gym.error.DependencyNotInstalled) as exc:
+        raise ConfigError(f'hopper_v5_step needs MuJoCo: pip install -e ".[bench]" ({exc})') from exc
+    action = np.zeros(env.action_space.shape, dtype=np.float32)
+    return _env_step_times(env, lambda obs, start: action, 50 * runs)
+
+
 SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
     "sim": {
         "sim_control_step": bench_sim_control_step,
@@ -177,6 +235,11 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
         "sim_startup_cached": bench_sim_startup_cached,
     },
     "grid": {"grid_single_seed_132": bench_grid_single_seed},
+    "env": {
+        "env_step": bench_env_step,
+        "env_step_tsid-adm": bench_env_step_tsid_adm,
+        "hopper_v5_step": bench_hopper_v5_step,
+    },
 }
 
 

@@ -76,7 +76,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
 
     bench = sub.add_parser("bench", help="run benchmarks; one line per benchmark")
-    bench.add_argument("suite", choices=("sim", "controllers", "grid"), help="benchmark suite")
+    bench.add_argument("suite", choices=("sim", "controllers", "grid", "env"), help="benchmark suite")
     bench.add_argument("--json", action="store_true", help="print one JSON object per line")
     bench.add_argument("--runs", type=int, default=60, help="repetitions per benchmark (default 60)")
     return parser

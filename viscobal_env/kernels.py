@@ -598,3 +598,73 @@ def centroidal_force_terms(terms, f, df, report):
     report[R_L] = terms[OFF_L]
     report[R_DL] = dl
     report[R_DDL] = ddl
+
+
+# ---- Gymnasium env: per-step observation, reward inputs and checks ---------------------------
+E_STATE_SQ, E_SNAP_Y, E_SNAP_Z, E_SNAP_SQ, E_TILT, E_COM_Z, E_IN_BOUNDS, E_SAT_L, E_SAT_R = range(9)
+ENV_OUT_SIZE = 9
+
+
+@njit(cache=True, error_model="numpy")
+def env_observation(x, log10_alpha, obs):
+    """The exact (noise-free) observation of ``VisoElasticBalance-v0`` from the state buffer."""
+    for j in range(4):
+        obs[j] = x[X_Q + 4 + j]
+    obs[4] = x[X_Q]
+    obs[5] = x[X_Q + 1]
+    obs[6] = np.arctan2(x[X_Q + 3], x[X_Q + 2])
+    for j in range(7):
+        obs[7 + j] = x[X_V + j]
+    for j in range(4):
+        obs[14 + j] = x[X_F + j]
+        obs[18 + j] = x[X_DF + j]
+    obs[22] = log10_alpha
+
+
+@njit(cache=True, error_model="numpy")
+def env_step_terms(x, com_before, com_ref, jerk_prev, mu, dt, obs, obs_low, obs_high, out):
+    """Reward inputs and checks after a control step; updates ``jerk_prev`` to the new jerk.
+
+    out: |c_before - c*|^2, snap (y, z) = (j - j_prev) / dt, |snap|^2, base tilt |theta|,
+    CoM height, observation inside [obs_low, obs_high] (1/0), friction-cone saturation of the
+    left and right foot (1/0: in contact, f_z > 0 and |f_y| >= mu f_z).
+    """
+    rep = X_REPORT
+    out[E_STATE_SQ] = (com_before[0] - com_ref[0]) ** 2 + (com_before[1] - com_ref[1]) ** 2
+    sy = (x[rep + R_JCOM] - jerk_prev[0]) / dt
+    sz = (x[rep + R_JCOM + 1] - jerk_prev[1]) / dt
+    jerk_prev[0] = x[rep + R_JCOM]
+    jerk_prev[1] = x[rep + R_JCOM + 1]
+    out[E_SNAP_Y] = sy
+    out[E_SNAP_Z] = sz
+    out[E_SNAP_SQ] = sy * sy + sz * sz
+    out[E_TILT] = abs(np.arctan2(x[X_Q + 3], x[X_Q + 2]))
+    out[E_COM_Z] = x[rep + R_COM + 1]
+    inside = 1.0
+    for i in range(obs.shape[0]):
+        if not (obs_low[i] <= obs[i] <= obs_high[i]):
+            inside = 0.0
+    out[E_IN_BOUNDS] = inside
+    for foot in range(2):
+        fy = x[X_F + 2 * foot]
+        fz = x[X_F + 2 * foot + 1]
+        on = x[X_CONTACT + foot] > 0.0 and fz > 0.0 and abs(fy) >= mu * fz * (1.0 - 1e-9)
+        out[E_SAT_L + foot] = 1.0 if on else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def env_action_torques(action, limits, tau):
+    """Write clip(action, -1, 1) * limits into tau; return 1 if clipped, -1 if non-finite, else 0."""
+    clipped = 0
+    for i in range(4):
+        a = float(action[i])
+        if not np.isfinite(a):
+            return -1
+        if a > 1.0:
+            a = 1.0
+            clipped = 1
+        elif a < -1.0:
+            a = -1.0
+            clipped = 1
+        tau[i] = a * limits[i]
+    return clipped

@@ -41,6 +41,17 @@ class ModelTerms:
 
     def __init__(self) -> None:
         self.buffer = np.zeros(k.TERMS_SIZE)
+        self._make_views()
+
+    def __getstate__(self) -> dict:
+        return {"buffer": self.buffer}
+
+    def __setstate__(self, state: dict) -> None:
+        # the named arrays are views of the buffer: rebuild them instead of unpickling copies
+        self.buffer = state["buffer"]
+        self._make_views()
+
+    def _make_views(self) -> None:
         b = self.buffer
         self.M = b[k.OFF_M : k.OFF_M + 49].reshape(7, 7)
         self.h = b[k.OFF_H : k.OFF_H + 7]

@@ -85,6 +85,41 @@ class Simulator:
         sp[k.S_POS_WEIGHT] = INTEGRATORS[cfg.integrator]
         self._sp = sp
         self._x = np.zeros(k.STATE_SIZE)
+        self._make_views()
+        self.terms = ModelTerms()
+        self.rest_positions = self.model.terms(reference_configuration(), np.zeros(NV)).foot_pos.copy()
+        self.time = 0.0
+        self.steps = 0
+        self.diverged = False
+        self.divergence_reason = ""
+        self._is_reset = False
+
+    _VIEWS = (
+        "_q",
+        "_v",
+        "_f",
+        "_df",
+        "_rest",
+        "_in_contact",
+        "_filter",
+        "_cmd",
+        "_report",
+        "q",
+        "v",
+        "f",
+        "df",
+        "report",
+    )
+
+    def __getstate__(self) -> dict:
+        return {key: value for key, value in self.__dict__.items() if key not in self._VIEWS}
+
+    def __setstate__(self, state: dict) -> None:
+        # the state arrays are views of one buffer: rebuild them instead of unpickling copies
+        self.__dict__.update(state)
+        self._make_views()
+
+    def _make_views(self) -> None:
         x = self._x
         self._q = x[k.X_Q : k.X_Q + NQ]
         self._v = x[k.X_V : k.X_V + NV]
@@ -96,18 +131,11 @@ class Simulator:
         self._filter = x[k.X_FILTER : k.X_FILTER + 15]
         self._cmd = x[k.X_CMD : k.X_CMD + 7]
         self._report = x[k.X_REPORT : k.X_REPORT + k.REPORT_SIZE]
-        self.terms = ModelTerms()
-        self.rest_positions = self.model.terms(reference_configuration(), np.zeros(NV)).foot_pos.copy()
         self.q = _readonly(self._q)
         self.v = _readonly(self._v)
         self.f = _readonly(self._f)
         self.df = _readonly(self._df)
         self.report = _readonly(self._report)
-        self.time = 0.0
-        self.steps = 0
-        self.diverged = False
-        self.divergence_reason = ""
-        self._is_reset = False
 
     # ---- episode control ----------------------------------------------------------------------
     def reset(self, q=None, v=None) -> None:

@@ -1,0 +1,128 @@
+"""The paper's model-based controllers behind Stable-Baselines3's ``predict`` contract.
+
+``ControllerPolicy`` decodes each observation of ``VisoElasticBalance-v0`` (by the env's
+``observation_structure``) into a ``Measurement``, runs one controller per sub-environment and
+returns actions in [-1, 1] (torque / limit, clipped). It is stateful: ``episode_start[i]``
+(which SB3's ``evaluate_policy`` sets after every ``done``) resets sub-env i's controller and
+its EKF from that observation. One instance must not serve two concurrent evaluations.
+``deterministic`` is accepted and ignored: the controllers are deterministic.
+
+Example:
+    >>> import gymnasium as gym, viscobal_env
+    >>> from stable_baselines3.common.evaluation import evaluate_policy
+    >>> env = gym.make("VisoElasticBalance-v0")
+    >>> policy = ControllerPolicy("tsid-adm", gain_index=2)
+    >>> evaluate_policy(policy, env, n_eval_episodes=1)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from controllers.registry import check_controller_name, make_controller
+from viscobal_env.biped_env import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
+from viscobal_env.model import BipedModel
+from viscobal_env.sensors import Measurement
+
+CONTROL_PERIOD = 1e-3  # [s]
+
+
+def measurement_from_observation(obs: np.ndarray, t: float) -> Measurement:
+    """Rebuild the controller's ``Measurement`` from one observation vector."""
+    obs = np.asarray(obs, dtype=np.float64)
+    s = OBSERVATION_STRUCTURE
+    q = np.empty(8)
+    q[0:2] = obs[s["base_pose"]][:2]
+    theta = obs[s["base_pose"]][2]
+    q[2], q[3] = math.cos(theta), math.sin(theta)
+    q[4:] = obs[s["joint_pos"]]
+    v = np.concatenate([obs[s["base_vel"]], obs[s["joint_vel"]]])
+    return Measurement(t=t, q=q, v=v, f=obs[s["contact_forces"]].copy(), df=obs[s["contact_force_rates"]].copy())
+
+
+class ControllerPolicy:
+    """One of the four controllers at a gain set, as an SB3-style policy.
+
+    Args:
+        controller: "tsid-rigid", "adm-ctrl", "tsid-adm" or "tsid-flex-k".
+        gain_index: the gain set (0 = largest w_u).
+        estimator: "kinematic" (estimates = measurements, the noiseless study) or "ekf" (the
+            momentum EKF, the noisy study); observations do not say whether the env is noisy,
+            so choose the one matching the env's noise setting.
+        alpha: the nominal ground stiffness the controller is tuned for; None reads it from
+            each episode's first observation (log10_stiffness).
+
+    The controller is (re)built at each episode start (``episode_start[i]``, or the first
+    observation a sub-env sends), so the gains and the nominal stiffness follow the episode's
+    ground when ``alpha`` is None.
+    """
+
+    def __init__(
+        self, controller: str, gain_index: int = 0, *, estimator: str = "kinematic", alpha: float | None = None
+    ):
+        check_controller_name(controller)
+        self.controller = controller
+        self.gain_index = gain_index
+        self.estimator = estimator
+        self.alpha = alpha
+        make_controller(controller, gain_index=gain_index, alpha=alpha or 1.0, estimator=estimator)  # validates
+        self._controllers: list[Any] = []
+        self._steps: list[int] = []
+        self._model = BipedModel()
+
+    def config(self) -> dict[str, Any]:
+        """A JSON-serialisable description (recorded by the residual env at reset)."""
+        return {
+            "controller": self.controller,
+            "gain_index": self.gain_index,
+            "estimator": self.estimator,
+            "alpha": self.alpha,
+        }
+
+    def _start(self, i: int, obs: np.ndarray) -> None:
+        alpha = (
+            self.alpha if self.alpha is not None else float(10.0 ** obs[OBSERVATION_STRUCTURE["log10_stiffness"]][0])
+        )
+        ctrl = make_controller(
+            self.controller, gain_index=self.gain_index, alpha=alpha, model=self._model, estimator=self.estimator
+        )
+        ctrl.reset(measurement_from_observation(obs, 0.0))
+        self._controllers[i] = ctrl
+        self._steps[i] = 0
+
+    def torques(self, i: int, obs: np.ndarray) -> np.ndarray:
+        """Joint torques of sub-env i for this observation [N m, N] (unclipped)."""
+        meas = measurement_from_observation(obs, self._steps[i] * CONTROL_PERIOD)
+        self._steps[i] += 1
+        return self._controllers[i].compute(meas)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """SB3's ``predict``: actions in [-1, 1] for a single or batched observation.
+
+        Returns:
+            (actions, None): shape (4,) for one observation, (n_envs, 4) for a batch.
+        """
+        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
+            raise ValueError(
+                "predict() got an (observation, info) tuple: pass only the observation, e.g. "
+                "obs, info = env.reset(); policy.predict(obs)"
+            )
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        batch = obs[None, :] if single else obs
+        if batch.ndim != 2 or batch.shape[1] != OBS_SIZE:
+            raise ValueError(f"observation must have shape ({OBS_SIZE},) or (n_envs, {OBS_SIZE}), got {obs.shape}")
+        n = batch.shape[0]
+        if len(self._controllers) != n:
+            self._controllers = [None] * n
+            self._steps = [0] * n
+        starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool).reshape(n)
+        actions = np.empty((n, 4), dtype=np.float32)
+        for i in range(n):
+            if starts[i] or self._controllers[i] is None:
+                self._start(i, batch[i])
+            actions[i] = np.clip(self.torques(i, batch[i]) / TORQUE_LIMITS, -1.0, 1.0)
+        return (actions[0] if single else actions), None

@@ -1,0 +1,256 @@
+"""The Gymnasium env VisoElasticBalance-v0, its residual variant and the controller policies."""
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
+import viscobal_env
+from agents.controller_policy import ControllerPolicy
+from eval.grid import RunSpec, execute
+from viscobal_env.biped_env import OBSERVATION_STRUCTURE, VisoElasticBalanceEnv
+
+IDS = ["VisoElasticBalance-v0", "VisoElasticBalanceResidual-v0"]
+RANDOMISED = dict(
+    stiffness_range=(0.01, 1.0), damping_ratio_range=(0.2, 0.4), friction_range=(0.25, 0.35), noise_probability=1.0,
+    noise_scale_range=(0.5, 1.5), torque_filter=True, coulomb="published", random_direction=True, push_probability=1.0,
+    push_time_range=(0.1, 0.5), push_force_range=(20.0, 60.0),
+)  # fmt: skip
+
+
+def test_registered_ids_and_alias():
+    for env_id in (*IDS, "ViscoElasticBalance-v0", "viscobal_env:VisoElasticBalance-v0"):
+        env = gym.make(env_id)
+        assert env.spec.max_episode_steps == 6000
+        env.close()
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id):
+    env = gym.make(env_id, render_mode="rgb_array")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env.unwrapped)
+        sb3_check_env(gym.make(env_id), warn=True)
+
+
+def rollout(env, steps, seed, options=None):
+    """``steps`` steps under Adm-Ctrl (with its EKF) plus small seeded action noise, resetting
+    after an episode ends; returns observations, rewards and infos."""
+    policy = ControllerPolicy("adm-ctrl", 0, estimator="ekf")
+    obs, info = env.reset(seed=seed, options=options)
+    rng = np.random.default_rng(seed)
+    out, rewards, infos, start = [obs], [], [info], True
+    for _ in range(steps):
+        action, _ = policy.predict(obs, episode_start=np.array([start]))
+        action = np.clip(action + rng.uniform(-0.002, 0.002, 4), -1, 1).astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        start = terminated or truncated
+        if start:
+            obs, reset_info = env.reset()
+            infos.append(reset_info)
+        out.append(obs)
+        rewards.append(reward)
+        infos.append(info)
+    return np.array(out), np.array(rewards), infos
+
+
+def same_infos(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.keys() == y.keys()
+        for key in x:
+            if isinstance(x[key], dict):
+                assert x[key] == y[key]
+            else:
+                np.testing.assert_array_equal(np.asarray(x[key]), np.asarray(y[key]))
+
+
+def test_same_seed_same_rollout_with_noise_and_randomisation():
+    a = rollout(VisoElasticBalanceEnv(**RANDOMISED), 1000, seed=3)
+    b = rollout(VisoElasticBalanceEnv(**RANDOMISED), 1000, seed=3)
+    c = rollout(VisoElasticBalanceEnv(**RANDOMISED), 1000, seed=4)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    same_infos(a[2], b[2])
+    assert len(a[0]) == 1001
+    assert a[2][0]["factors"] != c[2][0]["factors"]
+
+
+def test_pickle_round_trip_continues_identically():
+    env = VisoElasticBalanceEnv(**RANDOMISED)
+    env.reset(seed=1)
+    for _ in range(10):
+        env.step(np.zeros(4, dtype=np.float32))
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(20):
+        a = env.step(np.full(4, 0.01, dtype=np.float32))
+        b = clone.step(np.full(4, 0.01, dtype=np.float32))
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1] == b[1]
+
+
+def test_reward_is_the_sum_of_its_terms_and_info_is_complete():
+    env = gym.make("VisoElasticBalance-v0")
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+    terms = {k: v for k, v in info.items() if k.startswith("reward_")}
+    assert set(terms) == {"reward_alive", "reward_state", "reward_snap"}
+    assert reward == pytest.approx(sum(terms.values()), abs=1e-12)
+    for key in (
+        "com",
+        "com_vel",
+        "com_acc",
+        "com_jerk",
+        "com_snap",
+        "contact_forces",
+        "friction_cone_saturated",
+        "diverged",
+    ):
+        assert key in info
+
+
+def test_truncation_reports_the_papers_costs():
+    env = gym.make("VisoElasticBalance-v0", max_episode_steps=50)
+    env.reset(seed=0, options={"scenario": "stiff"})
+    for _ in range(50):
+        _, _, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))
+        assert not terminated
+    assert truncated and info["episode_steps"] == 50
+    assert info["episode_state_cost"] > 0 and np.isfinite(info["episode_snap_cost"])
+
+
+def test_a_fall_terminates_cleanly_without_nan():
+    env = VisoElasticBalanceEnv()
+    obs, _ = env.reset(seed=0, options={"scenario": "soft"})
+    for _ in range(6000):
+        obs, _, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))  # no torque: it collapses
+        assert np.all(np.isfinite(obs))
+        if terminated:
+            break
+    assert terminated and not truncated and info["termination_reason"]
+    assert np.isfinite(info["episode_state_cost"]) and info["episode_steps"] < 6000
+
+
+@pytest.mark.parametrize("controller", ["tsid-rigid", "adm-ctrl", "tsid-adm", "tsid-flex-k"])
+def test_evaluate_policy_gives_the_costs_of_a_direct_run(controller):
+    scenario_name, gain = ("stiff", 3) if controller == "tsid-rigid" else ("soft", 0 if controller == "adm-ctrl" else 2)
+    env = gym.make("VisoElasticBalance-v0")
+    env.reset(seed=0, options={"scenario": scenario_name})
+    final = {}
+
+    def grab(locals_, globals_):
+        if locals_["done"]:
+            final.update(locals_["info"])
+
+    class FixedScenario(gym.Wrapper):
+        def reset(self, **kwargs):
+            return self.env.reset(seed=0, options={"scenario": scenario_name})
+
+    evaluate_policy(ControllerPolicy(controller, gain), Monitor(FixedScenario(env)), n_eval_episodes=1, callback=grab)
+    direct = execute(RunSpec(scenario_name, controller, gain, 0))["row"]
+    assert final["episode_steps"] == 6000
+    assert final["episode_state_cost"] == pytest.approx(direct["state_cost"], rel=1e-4)
+    assert final["episode_snap_cost"] == pytest.approx(direct["snap_cost"], rel=1e-3)
+
+
+def test_policy_is_batched_and_resets_on_episode_start():
+    envs = gym.make_vec("VisoElasticBalance-v0", num_envs=2, vectorization_mode="sync")
+    obs, _ = envs.reset(seed=[0, 1], options={"scenario": "medium"})
+    policy = ControllerPolicy("tsid-adm", 2)
+    actions, state = policy.predict(obs, episode_start=np.array([True, True]))
+    assert actions.shape == (2, 4) and state is None and actions.dtype == np.float32
+    first = policy._controllers[0]
+    policy.predict(obs, episode_start=np.array([True, False]))
+    assert policy._controllers[0] is not first and policy._steps[1] == 2
+    with pytest.raises(ValueError, match="observation, info"):
+        policy.predict(envs.reset(seed=0))
+    envs.close()
+
+
+def test_subproc_vec_env_runs():
+    venv = SubprocVecEnv([lambda: gym.make("VisoElasticBalance-v0") for _ in range(2)], start_method="fork")
+    obs = venv.reset()
+    for _ in range(5):
+        obs, rewards, dones, infos = venv.step(np.zeros((2, 4), dtype=np.float32))
+    assert obs.shape == (2, 23) and np.all(np.isfinite(rewards))
+    venv.close()
+
+
+def test_residual_env_adds_the_scaled_residual_and_records_its_base():
+    env = gym.make("VisoElasticBalanceResidual-v0", residual_scale=0.1)
+    obs, info = env.reset(seed=0, options={"scenario": "soft"})
+    assert info["base_controller"] == {
+        "controller": "tsid-adm",
+        "gain_index": 2,
+        "estimator": "kinematic",
+        "alpha": None,
+    }
+    _, _, _, _, step_info = env.step(np.ones(4, dtype=np.float32))
+    base = step_info["base_action"]
+    assert np.all(np.abs(base) <= 1.0)
+    with pytest.raises(ValueError, match="residual_scale must be in"):
+        gym.make("VisoElasticBalanceResidual-v0", residual_scale=2.0)
+    with pytest.raises(ValueError, match="unknown base_controller keys"):
+        gym.make("VisoElasticBalanceResidual-v0", base_controller={"gains": 1})
+
+
+def test_rendered_frame_is_a_real_image(tmp_path):
+    env = gym.make("VisoElasticBalance-v0", render_mode="rgb_array")
+    env.reset(seed=0, options={"scenario": "soft"})
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 10
+    assert env.metadata["render_fps"] == 50
+    env.close()
+
+
+def test_bad_arguments_raise_clear_errors():
+    with pytest.raises(ValueError, match="stiffness_range must satisfy"):
+        VisoElasticBalanceEnv(stiffness_range=(0.0, 1.0))
+    with pytest.raises(ValueError, match="noise_probability must be a probability"):
+        VisoElasticBalanceEnv(noise_probability=2)
+    with pytest.raises(ValueError, match="coulomb must be one of"):
+        VisoElasticBalanceEnv(coulomb="swapped")
+    env = VisoElasticBalanceEnv()
+    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['stifness'\]"):
+        env.reset(seed=0, options={"stifness": 0.1})
+    with pytest.raises(ValueError, match="unknown scenario"):
+        env.reset(seed=0, options={"scenario": "squishy"})
+    with pytest.raises(ValueError, match="option stiffness must be a finite number > 0"):
+        env.reset(seed=0, options={"stiffness": -1.0})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(4,\)"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="action must be finite"):
+        env.step(np.array([np.nan, 0, 0, 0]))
+    _, _, _, _, info = env.step(np.array([2.0, 0, 0, 0]))
+    assert info["action_clipped"]
+
+
+def test_observation_structure_names_every_slice():
+    covered = sorted(i for s in OBSERVATION_STRUCTURE.values() for i in range(s.start, s.stop))
+    assert covered == list(range(23))
+    assert viscobal_env.ENV_ID == "VisoElasticBalance-v0"
+
+
+def test_record_video_writes_a_file(tmp_path):
+    pytest.importorskip("moviepy")
+    from gymnasium.wrappers import RecordVideo
+
+    base = gym.make("VisoElasticBalance-v0", render_mode="rgb_array", max_episode_steps=40)
+    env = RecordVideo(base, str(tmp_path / "videos"), episode_trigger=lambda episode: True, disable_logger=True)
+    env.reset(seed=0, options={"scenario": "stiff"})
+    for _ in range(40):
+        *_, terminated, truncated, _ = env.step(np.zeros(4, dtype=np.float32))
+        if terminated or truncated:
+            break
+    env.close()
+    assert list((tmp_path / "videos").glob("*.mp4"))

@@ -1,0 +1,512 @@
+"""The Gymnasium environment ``VisoElasticBalance-v0``: keep the biped's CoM still on soft ground."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from viscobal_env import kernels as k
+from viscobal_env.config import COULOMB_PRESETS, SimConfig
+from viscobal_env.episode import FallCriteria
+from viscobal_env.model import BipedModel
+from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ, scenario
+from viscobal_env.sensors import NoiseParams, SensorModel
+from viscobal_env.sim import Simulator, study_initial_state
+
+#: Joint torque at action +-1 (rhip [N m], rknee [N], lhip [N m], lknee [N]).
+TORQUE_LIMITS = np.array([300.0, 1500.0, 300.0, 1500.0])
+#: Observation layout: name -> slice (see the class docstring for units).
+OBSERVATION_STRUCTURE: dict[str, slice] = {
+    "joint_pos": slice(0, 4),
+    "base_pose": slice(4, 7),
+    "base_vel": slice(7, 10),
+    "joint_vel": slice(10, 14),
+    "contact_forces": slice(14, 18),
+    "contact_force_rates": slice(18, 22),
+    "log10_stiffness": slice(22, 23),
+}
+OBS_SIZE = 23
+#: Physical envelope of the observations (a state outside it ends the episode).
+OBS_HIGH = np.array(
+    [10.0, 10.0, 10.0, 10.0]  # joint positions [rad, m]
+    + [100.0, 100.0, math.pi]  # base y, z [m], theta [rad]
+    + [1e3] * 7  # velocities [m/s, rad/s]
+    + [1.0e5] * 4  # contact forces [N] (the simulator's max_contact_force)
+    + [1.0e9] * 4  # force rates [N/s]
+    + [2.0],  # log10 alpha
+    dtype=np.float32,
+)
+OBS_LOW = -OBS_HIGH
+OBS_LOW[22] = -4.0
+OBS_HIGH64 = OBS_HIGH.astype(np.float64)
+OBS_LOW64 = OBS_LOW.astype(np.float64)
+DEFAULT_REWARD_WEIGHTS = {"alive": 1.0, "state": 1.0e4, "snap": 1.0e-6}
+OPTION_KEYS = (
+    "scenario", "stiffness", "damping_ratio", "friction", "noise", "noise_scale", "torque_filter", "coulomb",
+    "init_com_speed", "init_direction", "push",
+)  # fmt: skip
+_STUDY_COM_SPEED = 0.10896  # [m/s] lateral CoM speed of the study's initial state
+
+
+def _check_range(name: str, value, low: float, high: float, unit: str, log: bool = False) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a (min, max) pair {unit}, got {value!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)) or a > b or a < low or b > high or (log and a <= 0):
+        raise ValueError(f"{name} must satisfy {low} <= min <= max <= {high} {unit}, got {value!r}")
+    return a, b
+
+
+class VisoElasticBalanceEnv(gym.Env):
+    """Balance the reduced planar biped standing on visco-elastic (spring-damper) ground.
+
+    ## Description
+    The robot of Flayols et al. (2021) -- planar base, two hip roll joints, two prismatic knees,
+    point feet on linear springs with damping B = 2 zeta sqrt(K) -- starts on pre-loaded
+    springs with the study's lateral CoM push (about 0.11 m/s). The agent commands the 4 joint
+    torques every 1 ms (10 simulator sub-steps) and is rewarded for keeping the CoM at its
+    initial position with a smooth (low-snap) motion, the paper's two objectives.
+
+    ## Action Space
+    ``Box(-1, 1, (4,), float32)``; torque = action * limit. Out-of-range actions are clipped
+    to [-1, 1] (``info["action_clipped"]``); NaN or wrongly shaped actions raise.
+
+    | index | joint | torque at +-1 |
+    |---|---|---|
+    | 0 | right hip | 300 N m |
+    | 1 | right knee (prismatic) | 1500 N |
+    | 2 | left hip | 300 N m |
+    | 3 | left knee (prismatic) | 1500 N |
+
+    ## Observation Space
+    ``Box(low, high, (23,), float32)`` with a generous physical envelope (``OBS_HIGH``; a state
+    leaving it ends the episode), what the robot senses (noisy when noise is on), sliced by
+    ``observation_structure``:
+
+    | slice | name | quantity | unit |
+    |---|---|---|---|
+    | 0:4 | joint_pos | encoders (rhip, rknee, lhip, lknee) | rad, m |
+    | 4:7 | base_pose | base y, z (world) and angle theta | m, m, rad |
+    | 7:10 | base_vel | base linear velocity (base frame) and angular rate | m/s, rad/s |
+    | 10:14 | joint_vel | joint velocities | rad/s, m/s |
+    | 14:18 | contact_forces | foot forces (L y, L z, R y, R z) | N |
+    | 18:22 | contact_force_rates | their derivatives (the simulator's -K p') | N/s |
+    | 22 | log10_stiffness | log10 alpha of the nominal K = alpha 2e5 N/m | - |
+
+    ## Rewards
+    Per control step, with c* the CoM at reset and s the CoM snap (finite difference of the
+    force-based CoM jerk, as the paper's snap cost)::
+
+        reward = w_alive - w_state |c - c*|^2 - w_snap |s|^2
+
+    defaults w_alive = 1, w_state = 1e4 / m^2 (1 per step at 1 cm), w_snap = 1e-6 s^8/m^2 (1 per
+    step at 1000 m/s^4). Each term is in ``info["reward_alive" | "reward_state" |
+    "reward_snap"]`` and they sum to the reward. Every step's ``info`` also carries
+    ``episode_state_cost`` [m] and ``episode_snap_cost`` [m/s^4], the paper's RMS costs of the
+    episode so far (``eval.metrics``: samples at the start of each control step), so the info of
+    the last step, whether terminated or truncated, holds the episode's costs.
+
+    ## Starting State
+    The study's start (reference-facts 2.7) on ground of the drawn stiffness; the initial
+    velocity is the study's, scaled to the drawn CoM speed and direction.
+
+    ## Episode End
+    Terminated on a fall (base tilt > 0.7 rad or CoM below 0.25 m), an observation outside its
+    envelope, or a diverged simulation (``info["diverged"]``; the observation then holds the
+    last finite state); ``info["termination_reason"]`` says which. Truncated by the
+    registered time limit, 6000 steps = 6 s.
+
+    ## Arguments
+    ``stiffness_range`` (alpha, log-uniform, default (0.01, 1)), ``damping_ratio_range``
+    (zeta, uniform, (0.3, 0.3)), ``friction_range`` (mu, uniform, (0.3, 0.3)),
+    ``noise_probability`` (chance of a noisy episode, 0), ``noise_scale_range`` (multiplier of
+    the published sensor noise, (1, 1)), ``torque_filter`` (30 Hz torque low-pass, False),
+    ``coulomb`` ("off", "published", "intended"), ``init_com_speed_range`` (m/s, (0.109,
+    0.109)), ``random_direction`` (random push sign, False), ``push_probability`` (0),
+    ``push_time_range`` (s, (0.5, 3)), ``push_duration_range`` (s, (0.05, 0.2)),
+    ``push_force_range`` (N, (50, 200), random sign), ``reward_weights``, ``render_mode``,
+    ``frame_skip`` (control steps per rendered frame, 20).
+    ``reset(options=...)`` fixes any factor: ``scenario`` (a name of
+    ``viscobal_env.scenarios.SCENARIOS``, e.g. "soft-noisy"), ``stiffness``,
+    ``damping_ratio``, ``friction``, ``noise`` (bool), ``noise_scale``, ``torque_filter``
+    (bool), ``coulomb``, ``init_com_speed``, ``init_direction`` (+1 or -1), ``push`` (None or
+    {"time", "duration", "force"}).
+
+    ## Rendering
+    ``rgb_array`` returns a 480 x 480 frame (robot, spring compression, contact-force arrows,
+    CoM), headless (matplotlib Agg, about 14 ms); ``human`` shows the frames in a matplotlib
+    window every ``frame_skip`` control steps, so ``render_fps`` = 1 / (frame_skip x 1 ms) = 50.
+    Gymnasium's ``RecordVideo`` calls ``render`` after every step, i.e. one frame per 1 ms:
+    pass ``fps=1000`` to it for real-time playback.
+
+    ## Version History
+    - v0: first release.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        *,
+        stiffness_range=(0.01, 1.0),
+        damping_ratio_range=(0.3, 0.3),
+        friction_range=(0.3, 0.3),
+        noise_probability: float = 0.0,
+        noise_scale_range=(1.0, 1.0),
+        torque_filter: bool = False,
+        coulomb: str = "off",
+        init_com_speed_range=(_STUDY_COM_SPEED, _STUDY_COM_SPEED),
+        random_direction: bool = False,
+        push_probability: float = 0.0,
+        push_time_range=(0.5, 3.0),
+        push_duration_range=(0.05, 0.2),
+        push_force_range=(50.0, 200.0),
+        reward_weights: Mapping[str, float] | None = None,
+        render_mode: str | None = None,
+        frame_skip: int = 20,
+    ) -> None:
+        self.stiffness_range = _check_range("stiffness_range", stiffness_range, 1e-4, 100.0, "[-] (alpha)", log=True)
+        self.damping_ratio_range = _check_range("damping_ratio_range", damping_ratio_range, 0.0, 10.0, "[-]")
+        self.friction_range = _check_range("friction_range", friction_range, 0.0, 10.0, "[-]")
+        self.noise_scale_range = _check_range("noise_scale_range", noise_scale_range, 0.0, 100.0, "[-]")
+        self.init_com_speed_range = _check_range("init_com_speed_range", init_com_speed_range, 0.0, 2.0, "[m/s]")
+        self.push_time_range = _check_range("push_time_range", push_time_range, 0.0, 1e3, "[s]")
+        self.push_duration_range = _check_range("push_duration_range", push_duration_range, 0.0, 10.0, "[s]")
+        self.push_force_range = _check_range("push_force_range", push_force_range, 0.0, 1e4, "[N]")
+        for name, p in (("noise_probability", noise_probability), ("push_probability", push_probability)):
+            if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
+                raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
+        if coulomb not in COULOMB_PRESETS:
+            raise ValueError(f"coulomb must be one of {sorted(COULOMB_PRESETS)}, got {coulomb!r}")
+        if not isinstance(frame_skip, int) or isinstance(frame_skip, bool) or frame_skip < 1:
+            raise ValueError(f"frame_skip must be an integer >= 1 (control steps per frame), got {frame_skip!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        weights = dict(DEFAULT_REWARD_WEIGHTS)
+        for key, value in (reward_weights or {}).items():
+            if key not in DEFAULT_REWARD_WEIGHTS:
+                raise ValueError(f"unknown reward weight {key!r}; valid keys are {sorted(DEFAULT_REWARD_WEIGHTS)}")
+            weights[key] = float(value)
+        self.reward_weights = weights
+        self.noise_probability = float(noise_probability)
+        self.push_probability = float(push_probability)
+        self.torque_filter = bool(torque_filter)
+        self.coulomb = coulomb
+        self.random_direction = bool(random_direction)
+        self.render_mode = render_mode
+        self.frame_skip = frame_skip
+        self.control_period = 1e-3
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (self.control_period * frame_skip)))}
+        self.observation_structure = dict(OBSERVATION_STRUCTURE)
+        self.torque_limits = TORQUE_LIMITS.copy()
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        self.fall = FallCriteria()
+        self.model = BipedModel()
+        self._sim: Simulator | None = None
+        self._sim_key = None
+        self._sensors: SensorModel | None = None
+        self._renderer = None
+        self._human_fig = None
+        self.factors: dict[str, Any] = {}
+        self._obs64 = np.zeros(OBS_SIZE)
+        self._tau = np.zeros(4)
+        self._terms = np.zeros(k.ENV_OUT_SIZE)
+
+    # ---- episode --------------------------------------------------------------------------------
+    def _draw_factors(self, options: Mapping[str, Any]) -> dict[str, Any]:
+        rng = self.np_random
+        unknown = sorted(set(options) - set(OPTION_KEYS))
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; valid options are {list(OPTION_KEYS)}")
+        f: dict[str, Any] = {}
+        lo, hi = np.log(self.stiffness_range)
+        f["stiffness"] = float(np.exp(rng.uniform(lo, hi)))
+        f["damping_ratio"] = float(rng.uniform(*self.damping_ratio_range))
+        f["friction"] = float(rng.uniform(*self.friction_range))
+        f["noise"] = bool(rng.uniform() < self.noise_probability)
+        f["noise_scale"] = float(rng.uniform(*self.noise_scale_range))
+        f["torque_filter"] = self.torque_filter
+        f["coulomb"] = self.coulomb
+        f["init_com_speed"] = float(rng.uniform(*self.init_com_speed_range))
+        f["init_direction"] = int(rng.choice([-1, 1])) if self.random_direction else 1
+        push = None
+        if rng.uniform() < self.push_probability:
+            push = {
+                "time": float(rng.uniform(*self.push_time_range)),
+                "duration": float(rng.uniform(*self.push_duration_range)),
+                "force": float(rng.uniform(*self.push_force_range) * rng.choice([-1.0, 1.0])),
+            }
+        f["push"] = push
+        if "scenario" in options:
+            sc = scenario(options["scenario"])
+            f.update(
+                stiffness=sc.alpha, noise=sc.noisy, torque_filter=sc.noisy, coulomb="published" if sc.coulomb else "off"
+            )
+            f["scenario"] = sc.name
+        for key in OPTION_KEYS:
+            if key in options and key != "scenario":
+                f[key] = options[key]
+        self._validate_factors(f)
+        return f
+
+    @staticmethod
+    def _validate_factors(f: dict[str, Any]) -> None:
+        def positive(name, unit):
+            v = f[name]
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"option {name} must be a finite number > 0 {unit}, got {v!r}")
+
+        positive("stiffness", "[-] (alpha, K = alpha 2e5 N/m)")
+        for name, unit in (
+            ("damping_ratio", "[-]"),
+            ("friction", "[-]"),
+            ("noise_scale", "[-]"),
+            ("init_com_speed", "[m/s]"),
+        ):
+            v = f[name]
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"option {name} must be a finite number >= 0 {unit}, got {v!r}")
+        for name in ("noise", "torque_filter"):
+            if not isinstance(f[name], (bool, np.bool_)):
+                raise ValueError(f"option {name} must be a bool, got {f[name]!r}")
+        if f["coulomb"] not in COULOMB_PRESETS:
+            raise ValueError(f"option coulomb must be one of {sorted(COULOMB_PRESETS)}, got {f['coulomb']!r}")
+        if f["init_direction"] not in (-1, 1):
+            raise ValueError(f"option init_direction must be +1 or -1, got {f['init_direction']!r}")
+        push = f["push"]
+        if push is not None:
+            if not isinstance(push, Mapping) or set(push) != {"time", "duration", "force"}:
+                raise ValueError(
+                    f"option push must be None or a dict with keys time [s], duration [s], force [N], got {push!r}"
+                )
+            if not all(isinstance(push[k2], (int, float)) and math.isfinite(push[k2]) for k2 in push):
+                raise ValueError(f"option push values must be finite numbers, got {push!r}")
+            if push["time"] < 0 or push["duration"] < 0:
+                raise ValueError(f"option push time and duration must be >= 0 [s], got {push!r}")
+
+    def _simulator(self, f: dict[str, Any]) -> Simulator:
+        key = (f["stiffness"], f["damping_ratio"], f["friction"], f["torque_filter"], f["coulomb"])
+        if key != self._sim_key:
+            config = SimConfig(
+                stiffness_multiplier=f["stiffness"],
+                damping_ratio=f["damping_ratio"],
+                friction_coefficient=f["friction"],
+                torque_filter_cutoff_hz=NOISY_TORQUE_FILTER_HZ if f["torque_filter"] else None,
+                joint_coulomb=f["coulomb"],
+            )
+            self._sim = Simulator(config, self.model)
+            self._sim_key = key
+        return self._sim
+
+    def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
+        """Start an episode; ``options`` may fix any randomised factor (class docstring)."""
+        super().reset(seed=seed)
+        f = self._draw_factors(options or {})
+        self.factors = f
+        sim = self._simulator(f)
+        q0, v0 = study_initial_state(self.model, sim.config)
+        study_speed = float(self.model.terms(q0, v0).com_vel[0])
+        v0 = v0 * (f["init_com_speed"] / study_speed) * f["init_direction"]
+        sim.reset(q0, v0)
+        self._sensors = (
+            SensorModel(NoiseParams(scale=f["noise_scale"]), self.model, sim.config.stiffness) if f["noise"] else None
+        )
+        self._steps = 0
+        self._com_ref = sim.terms.com.copy()
+        self._com = sim.report[k.R_COM : k.R_COM + 2].copy()
+        self._jerk = sim.report[k.R_JCOM : k.R_JCOM + 2].copy()  # updated in place by env_step_terms
+        self._state_sq_sum = 0.0  # sum over samples 0..n-1 of |c_i - c*|^2 [m^2]
+        self._snap_sq_sum = 0.0  # sum over samples 0..n-2 of |snap_i|^2 (the last snap counts 0)
+        self._last_snap_sq = 0.0
+        self._ended = False
+        obs = self._get_obs()
+        info = self._get_reset_info()
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def step(self, action):
+        """Apply ``action`` (4 joint torques in [-1, 1]) for one 1 ms control step."""
+        if self._sim is None or self._ended:
+            raise RuntimeError("call reset() before step() (and after an episode ended)")
+        action = np.asarray(action)
+        if action.shape != (4,):
+            raise ValueError(f"action must have shape (4,) (joint torques in [-1, 1]), got shape {action.shape}")
+        tau = self._tau
+        clipped = k.env_action_torques(action, self.torque_limits, tau)
+        if clipped < 0:
+            raise ValueError(f"action must be finite, got {action.tolist()}")
+        sim = self._sim
+        push = self.factors["push"]
+        wrench = None
+        if push is not None and push["time"] <= sim.time < push["time"] + push["duration"]:
+            wrench = np.array([push["force"], 0.0, 0.0])
+        com_before = self._com
+        ok = sim.step(tau, base_wrench=wrench)
+        self._steps += 1
+        self._com = sim.report[k.R_COM : k.R_COM + 2].copy()
+        obs = self._get_obs()
+        terms = self._terms
+        k.env_step_terms(
+            sim._x, com_before, self._com_ref, self._jerk, sim.config.friction_coefficient, self.control_period,
+            self._obs64, OBS_LOW64, OBS_HIGH64, terms,
+        )  # fmt: skip
+        self._state_sq_sum += terms[k.E_STATE_SQ]
+        self._snap_sq_sum += self._last_snap_sq
+        self._last_snap_sq = terms[k.E_SNAP_SQ]
+        w = self.reward_weights
+        reward_info = {
+            "reward_alive": w["alive"],
+            "reward_state": -w["state"] * terms[k.E_STATE_SQ],
+            "reward_snap": -w["snap"] * terms[k.E_SNAP_SQ],
+        }
+        reward = reward_info["reward_alive"] + reward_info["reward_state"] + reward_info["reward_snap"]
+        why = self._termination_reason(ok, terms)
+        terminated = bool(why)
+        info = self._state_info(terms[k.E_SNAP_Y : k.E_SNAP_Z + 1].copy(), terms)
+        info.update(reward_info)
+        info["action_clipped"] = clipped == 1
+        info["diverged"] = not ok
+        info["fell"] = ok and terminated
+        info["termination_reason"] = why
+        info.update(self._episode_costs())
+        if terminated:
+            self._ended = True
+        if self.render_mode == "human" and self._steps % self.frame_skip == 0:
+            self.render()
+        return obs, reward, terminated, False, info
+
+    def _termination_reason(self, ok: bool, terms: np.ndarray) -> str:
+        if not ok:
+            return self._sim.divergence_reason
+        if terms[k.E_TILT] > self.fall.max_base_tilt:
+            return f"base tilt {terms[k.E_TILT]:.3f} rad > max_base_tilt {self.fall.max_base_tilt} rad"
+        if terms[k.E_COM_Z] < self.fall.min_com_height:
+            return f"CoM height {terms[k.E_COM_Z]:.3f} m < min_com_height {self.fall.min_com_height} m"
+        if terms[k.E_IN_BOUNDS] == 0.0:
+            return "the observation left its physical envelope (observation_space bounds)"
+        return ""
+
+    # ---- pieces -------------------------------------------------------------------------------------
+    def _get_obs(self) -> np.ndarray:
+        sim = self._sim
+        obs = self._obs64
+        log10_alpha = math.log10(sim.config.stiffness_multiplier)
+        if self._sensors is None:
+            k.env_observation(sim._x, log10_alpha, obs)
+        else:
+            meas = self._sensors.measure(sim.time, sim.q, sim.v, sim.f, sim.df, self.np_random)
+            q = meas.q
+            obs[0:4] = q[4:]
+            obs[4:6] = q[0:2]
+            obs[6] = math.atan2(q[3], q[2])
+            obs[7:14] = meas.v
+            obs[14:18] = meas.f
+            obs[18:22] = meas.df
+            obs[22] = log10_alpha
+        return obs.astype(np.float32)
+
+    def _state_info(self, snap: np.ndarray, terms: np.ndarray | None = None) -> dict[str, Any]:
+        sim = self._sim
+        rep = sim.report.copy()
+        saturated = np.zeros(2, dtype=bool) if terms is None else terms[k.E_SAT_L : k.E_SAT_R + 1] > 0.0
+        return {
+            "com": rep[k.R_COM : k.R_COM + 2],
+            "com_vel": rep[k.R_VCOM : k.R_VCOM + 2],
+            "com_acc": rep[k.R_ACOM : k.R_ACOM + 2],
+            "com_jerk": rep[k.R_JCOM : k.R_JCOM + 2],
+            "com_snap": snap,
+            "com_ref": self._com_ref.copy(),
+            "contact_forces": sim.f.copy(),
+            "in_contact": sim.in_contact,
+            "friction_cone_saturated": saturated,
+            "time": sim.time,
+        }
+
+    def _episode_costs(self) -> dict[str, Any]:
+        """The paper's costs of the episode so far (``eval.metrics``), if it ended now.
+
+        With n steps taken, the samples are 0 .. n-1 (the start of each step) and T = n dt:
+        state cost sqrt(sum |c_i - c*|^2 / n), snap cost sqrt(sum_{i < n-1} |s_i|^2 / n).
+        """
+        n = self._steps
+        return {
+            "episode_state_cost": math.sqrt(self._state_sq_sum / n),
+            "episode_snap_cost": math.sqrt(self._snap_sq_sum / n),
+            "episode_steps": n,
+        }
+
+    def _get_reset_info(self) -> dict[str, Any]:
+        return {"factors": dict(self.factors), **self._state_info(np.zeros(2))}
+
+    # ---- rendering ------------------------------------------------------------------------------
+    def render(self):
+        """``rgb_array``: an (H, W, 3) uint8 frame; ``human``: show it in a matplotlib window."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        from viscobal_env.render import BipedRenderer, FrameState
+
+        if self._renderer is None:
+            self._renderer = BipedRenderer()
+        sim = self._sim
+        frame = self._renderer.frame(
+            FrameState(
+                body_points=self._body_points(),
+                rest_positions=sim._rest.copy(),
+                forces=sim.f.copy(),
+                in_contact=sim.in_contact,
+                com=sim.terms.com.copy(),
+                time=sim.time,
+                label=f"alpha = {sim.config.stiffness_multiplier:.3g}" + (", noisy" if self._sensors else ""),
+            )
+        )
+        if self.render_mode == "rgb_array":
+            return frame
+        import matplotlib.pyplot as plt
+
+        if self._human_fig is None:
+            plt.ion()
+            self._human_fig, ax = plt.subplots()
+            self._human_image = ax.imshow(frame)
+            ax.axis("off")
+        else:
+            self._human_image.set_data(frame)
+        self._human_fig.canvas.draw_idle()
+        plt.pause(1.0 / self.metadata["render_fps"])
+        return None
+
+    def _body_points(self) -> np.ndarray:
+        """World (y, z) of base origin, right hip/knee/ankle, left hip/knee/ankle [m]."""
+        q = self._sim.q
+        p = self.model.params
+        c, s = q[2], q[3]
+        pts = [(q[0], q[1])]
+        for sigma, qi in ((-1.0, 4), (1.0, 6)):
+            hy, hz = sigma * p.hip_half_width, p.hip_z
+            hip = np.array([q[0] + c * hy - s * hz, q[1] + s * hy + c * hz])
+            ang = math.atan2(s, c) + q[qi]
+            ct, st = math.cos(ang), math.sin(ang)
+            ky, kz = sigma * p.knee_y, p.knee_z + q[qi + 1]
+            knee = hip + np.array([ct * ky - st * kz, st * ky + ct * kz])
+            ankle = knee + np.array([-st * p.ankle_z, ct * p.ankle_z])
+            pts += [tuple(hip), tuple(knee), tuple(ankle)]
+        return np.array(pts)
+
+    def close(self) -> None:
+        """Release the renderer and any window."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._human_fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._human_fig)
+            self._human_fig = None
