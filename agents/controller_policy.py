@@ -28,19 +28,29 @@ from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
 CONTROL_PERIOD = 1e-3  # [s]
+_INV_LIMITS = 1.0 / TORQUE_LIMITS
+
+
+_S = OBSERVATION_STRUCTURE
+# q = (base y, base z, cos theta, sin theta, joints): where each entry comes from in the observation
+_Q_FROM_OBS = np.r_[
+    np.arange(_S["base_pose"].start, _S["base_pose"].start + 2),
+    np.arange(2),
+    np.arange(_S["joint_pos"].start, _S["joint_pos"].stop),
+]
+_THETA = _S["base_pose"].start + 2
+_V = np.r_[np.arange(_S["base_vel"].start, _S["base_vel"].stop), np.arange(_S["joint_vel"].start, _S["joint_vel"].stop)]
 
 
 def measurement_from_observation(obs: np.ndarray, t: float) -> Measurement:
     """Rebuild the controller's ``Measurement`` from one observation vector."""
     obs = np.asarray(obs, dtype=np.float64)
-    s = OBSERVATION_STRUCTURE
-    q = np.empty(8)
-    q[0:2] = obs[s["base_pose"]][:2]
-    theta = obs[s["base_pose"]][2]
+    q = obs[_Q_FROM_OBS]
+    theta = obs[_THETA]
     q[2], q[3] = math.cos(theta), math.sin(theta)
-    q[4:] = obs[s["joint_pos"]]
-    v = np.concatenate([obs[s["base_vel"]], obs[s["joint_vel"]]])
-    return Measurement(t=t, q=q, v=v, f=obs[s["contact_forces"]].copy(), df=obs[s["contact_force_rates"]].copy())
+    return Measurement(
+        t=t, q=q, v=obs[_V], f=obs[_S["contact_forces"]].copy(), df=obs[_S["contact_force_rates"]].copy()
+    )
 
 
 class ControllerPolicy:
@@ -124,5 +134,5 @@ class ControllerPolicy:
         for i in range(n):
             if starts[i] or self._controllers[i] is None:
                 self._start(i, batch[i])
-            actions[i] = np.clip(self.torques(i, batch[i]) / TORQUE_LIMITS, -1.0, 1.0)
+            actions[i] = np.clip(self.torques(i, batch[i]) * _INV_LIMITS, -1.0, 1.0)
         return (actions[0] if single else actions), None

@@ -370,13 +370,18 @@ class VisoElasticBalanceEnv(gym.Env):
         reward = reward_info["reward_alive"] + reward_info["reward_state"] + reward_info["reward_snap"]
         why = self._termination_reason(ok, terms)
         terminated = bool(why)
-        info = self._state_info(terms[k.E_SNAP_Y : k.E_SNAP_Z + 1].copy(), terms)
-        info.update(reward_info)
-        info["action_clipped"] = clipped == 1
-        info["diverged"] = not ok
-        info["fell"] = ok and terminated
-        info["termination_reason"] = why
-        info.update(self._episode_costs())
+        n = self._steps
+        info = self._state_info(terms)
+        info.update(
+            reward_info,
+            action_clipped=clipped == 1,
+            diverged=not ok,
+            fell=ok and terminated,
+            termination_reason=why,
+            episode_state_cost=math.sqrt(self._state_sq_sum / n),
+            episode_snap_cost=math.sqrt(self._snap_sq_sum / n),
+            episode_steps=n,
+        )
         if terminated:
             self._ended = True
         if self.render_mode == "human" and self._steps % self.frame_skip == 0:
@@ -413,38 +418,37 @@ class VisoElasticBalanceEnv(gym.Env):
             obs[22] = log10_alpha
         return obs.astype(np.float32)
 
-    def _state_info(self, snap: np.ndarray, terms: np.ndarray | None = None) -> dict[str, Any]:
-        sim = self._sim
-        rep = sim.report.copy()
-        saturated = np.zeros(2, dtype=bool) if terms is None else terms[k.E_SAT_L : k.E_SAT_R + 1] > 0.0
-        return {
-            "com": rep[k.R_COM : k.R_COM + 2],
-            "com_vel": rep[k.R_VCOM : k.R_VCOM + 2],
-            "com_acc": rep[k.R_ACOM : k.R_ACOM + 2],
-            "com_jerk": rep[k.R_JCOM : k.R_JCOM + 2],
-            "com_snap": snap,
-            "com_ref": self._com_ref.copy(),
-            "contact_forces": sim.f.copy(),
-            "in_contact": sim.in_contact,
-            "friction_cone_saturated": saturated,
-            "time": sim.time,
-        }
+    def _state_info(self, terms: np.ndarray) -> dict[str, Any]:
+        """The true state for ``info`` from the ``env_step_terms`` block (a fresh copy).
 
-    def _episode_costs(self) -> dict[str, Any]:
-        """The paper's costs of the episode so far (``eval.metrics``), if it ended now.
-
-        With n steps taken, the samples are 0 .. n-1 (the start of each step) and T = n dt:
+        ``episode_state_cost`` and ``episode_snap_cost`` (added by ``step``) are the costs of the
+        episode so far: with n steps taken the samples are 0 .. n-1 (the start of each step),
         state cost sqrt(sum |c_i - c*|^2 / n), snap cost sqrt(sum_{i < n-1} |s_i|^2 / n).
         """
-        n = self._steps
+        block = terms.copy()
+        flags = block[k.E_SAT : k.E_CONTACT + 2] > 0.0
         return {
-            "episode_state_cost": math.sqrt(self._state_sq_sum / n),
-            "episode_snap_cost": math.sqrt(self._snap_sq_sum / n),
-            "episode_steps": n,
+            "com": block[k.E_COM : k.E_COM + 2],
+            "com_vel": block[k.E_VCOM : k.E_VCOM + 2],
+            "com_acc": block[k.E_ACOM : k.E_ACOM + 2],
+            "com_jerk": block[k.E_JCOM : k.E_JCOM + 2],
+            "com_snap": block[k.E_SNAP_Y : k.E_SNAP_Z + 1],
+            "com_ref": self._com_ref.copy(),
+            "contact_forces": block[k.E_FORCES : k.E_FORCES + 4],
+            "in_contact": flags[2:4],
+            "friction_cone_saturated": flags[0:2],
+            "time": self._sim.time,
         }
 
     def _get_reset_info(self) -> dict[str, Any]:
-        return {"factors": dict(self.factors), **self._state_info(np.zeros(2))}
+        sim = self._sim
+        terms = self._terms
+        k.env_step_terms(
+            sim._x, self._com, self._com_ref, self._jerk.copy(), sim.config.friction_coefficient, self.control_period,
+            self._obs64, OBS_LOW64, OBS_HIGH64, terms,
+        )  # fmt: skip
+        terms[k.E_SNAP_Y : k.E_SNAP_SQ + 1] = 0.0  # no step yet
+        return {"factors": dict(self.factors), **self._state_info(terms)}
 
     # ---- rendering ------------------------------------------------------------------------------
     def render(self):

@@ -601,8 +601,12 @@ def centroidal_force_terms(terms, f, df, report):
 
 
 # ---- Gymnasium env: per-step observation, reward inputs and checks ---------------------------
-E_STATE_SQ, E_SNAP_Y, E_SNAP_Z, E_SNAP_SQ, E_TILT, E_COM_Z, E_IN_BOUNDS, E_SAT_L, E_SAT_R = range(9)
-ENV_OUT_SIZE = 9
+E_STATE_SQ, E_SNAP_Y, E_SNAP_Z, E_SNAP_SQ, E_TILT, E_COM_Z, E_IN_BOUNDS = range(7)
+E_SAT = 7  # (2,) friction-cone saturation, left, right (1/0)
+E_CONTACT = 9  # (2,) in contact, left, right (1/0)
+E_COM, E_VCOM, E_ACOM, E_JCOM = 11, 13, 15, 17  # (2,) each: the CoM state after the step
+E_FORCES = 19  # (4,) contact forces
+ENV_OUT_SIZE = 23
 
 
 @njit(cache=True, error_model="numpy")
@@ -625,9 +629,10 @@ def env_observation(x, log10_alpha, obs):
 def env_step_terms(x, com_before, com_ref, jerk_prev, mu, dt, obs, obs_low, obs_high, out):
     """Reward inputs and checks after a control step; updates ``jerk_prev`` to the new jerk.
 
-    out: |c_before - c*|^2, snap (y, z) = (j - j_prev) / dt, |snap|^2, base tilt |theta|,
-    CoM height, observation inside [obs_low, obs_high] (1/0), friction-cone saturation of the
-    left and right foot (1/0: in contact, f_z > 0 and |f_y| >= mu f_z).
+    out (``E_*`` offsets): |c_before - c*|^2, snap (y, z) = (j - j_prev) / dt, |snap|^2, base
+    tilt |theta|, CoM height, observation inside [obs_low, obs_high] (1/0), friction-cone
+    saturation per foot (1/0: in contact, f_z > 0 and |f_y| >= mu f_z), contact flags, the CoM
+    position, velocity, acceleration and jerk, and the contact forces.
     """
     rep = X_REPORT
     out[E_STATE_SQ] = (com_before[0] - com_ref[0]) ** 2 + (com_before[1] - com_ref[1]) ** 2
@@ -649,7 +654,15 @@ def env_step_terms(x, com_before, com_ref, jerk_prev, mu, dt, obs, obs_low, obs_
         fy = x[X_F + 2 * foot]
         fz = x[X_F + 2 * foot + 1]
         on = x[X_CONTACT + foot] > 0.0 and fz > 0.0 and abs(fy) >= mu * fz * (1.0 - 1e-9)
-        out[E_SAT_L + foot] = 1.0 if on else 0.0
+        out[E_SAT + foot] = 1.0 if on else 0.0
+        out[E_CONTACT + foot] = x[X_CONTACT + foot]
+    for j in range(2):
+        out[E_COM + j] = x[rep + R_COM + j]
+        out[E_VCOM + j] = x[rep + R_VCOM + j]
+        out[E_ACOM + j] = x[rep + R_ACOM + j]
+        out[E_JCOM + j] = x[rep + R_JCOM + j]
+    for j in range(4):
+        out[E_FORCES + j] = x[X_F + j]
 
 
 @njit(cache=True, error_model="numpy")

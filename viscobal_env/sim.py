@@ -196,7 +196,8 @@ class Simulator:
             raise SimulationDiverged(
                 f"cannot step: {self.divergence_reason or 'the simulator was never reset'}; call reset()"
             )
-        tau = np.asarray(tau, dtype=np.float64)
+        if type(tau) is not np.ndarray or tau.dtype != np.float64:
+            tau = np.asarray(tau, dtype=np.float64)
         if tau.shape != (4,):
             raise DimensionError(f"tau must have shape (4,) [N m, N, N m, N], got shape {tau.shape}")
         cmd = self._cmd
