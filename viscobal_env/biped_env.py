@@ -45,6 +45,7 @@ OBS_LOW = -OBS_HIGH
 OBS_LOW[22] = -4.0
 OBS_HIGH64 = OBS_HIGH.astype(np.float64)
 OBS_LOW64 = OBS_LOW.astype(np.float64)
+OBS_BOUNDS64 = np.stack([OBS_LOW64, OBS_HIGH64])
 DEFAULT_REWARD_WEIGHTS = {"alive": 1.0, "state": 1.0e4, "snap": 1.0e-6}
 OPTION_KEYS = (
     "scenario", "stiffness", "damping_ratio", "friction", "noise", "noise_scale", "torque_filter", "coulomb",
@@ -117,8 +118,8 @@ class VisoElasticBalanceEnv(gym.Env):
     velocity is the study's, scaled to the drawn CoM speed and direction.
 
     ## Episode End
-    Terminated on a fall (base tilt > 0.7 rad or CoM below 0.25 m), an observation outside its
-    envelope, or a diverged simulation (``info["diverged"]``; the observation then holds the
+    Terminated on a fall (base tilt > 0.7 rad or CoM below 0.25 m), a true state outside the
+    observation envelope, or a diverged simulation (``info["diverged"]``; the observation then holds the
     last finite state); ``info["termination_reason"]`` says which. Truncated by the
     registered time limit, 6000 steps = 6 s.
 
@@ -216,7 +217,7 @@ class VisoElasticBalanceEnv(gym.Env):
         self._human_fig = None
         self.factors: dict[str, Any] = {}
         self._obs64 = np.zeros(OBS_SIZE)
-        self._tau = np.zeros(4)
+        self._work = np.zeros(k.ENV_WORK_SIZE)  # CoM reference, previous jerk, push wrench, scalars
         self._terms = np.zeros(k.ENV_OUT_SIZE)
 
     # ---- episode --------------------------------------------------------------------------------
@@ -321,7 +322,13 @@ class VisoElasticBalanceEnv(gym.Env):
         self._steps = 0
         self._com_ref = sim.terms.com.copy()
         self._com = sim.report[k.R_COM : k.R_COM + 2].copy()
-        self._jerk = sim.report[k.R_JCOM : k.R_JCOM + 2].copy()  # updated in place by env_step_terms
+        work = self._work
+        work[:] = 0.0
+        work[k.W_COM_REF : k.W_COM_REF + 2] = self._com_ref
+        work[k.W_JERK : k.W_JERK + 2] = sim.report[k.R_JCOM : k.R_JCOM + 2]  # updated by each step
+        work[k.W_LOG10_ALPHA] = math.log10(sim.config.stiffness_multiplier)
+        work[k.W_MU] = sim.config.friction_coefficient
+        work[k.W_DT] = self.control_period
         self._state_sq_sum = 0.0  # sum over samples 0..n-1 of |c_i - c*|^2 [m^2]
         self._snap_sq_sum = 0.0  # sum over samples 0..n-2 of |snap_i|^2 (the last snap counts 0)
         self._last_snap_sq = 0.0
@@ -336,45 +343,45 @@ class VisoElasticBalanceEnv(gym.Env):
         """Apply ``action`` (4 joint torques in [-1, 1]) for one 1 ms control step."""
         if self._sim is None or self._ended:
             raise RuntimeError("call reset() before step() (and after an episode ended)")
-        action = np.asarray(action)
+        if type(action) is not np.ndarray:
+            action = np.asarray(action)
         if action.shape != (4,):
             raise ValueError(f"action must have shape (4,) (joint torques in [-1, 1]), got shape {action.shape}")
-        tau = self._tau
-        clipped = k.env_action_torques(action, self.torque_limits, tau)
-        if clipped < 0:
-            raise ValueError(f"action must be finite, got {action.tolist()}")
         sim = self._sim
+        sim.check_steppable()
         push = self.factors["push"]
-        wrench = None
+        work = self._work
+        work[k.W_WRENCH] = 0.0
         if push is not None and push["time"] <= sim.time < push["time"] + push["duration"]:
-            wrench = np.array([push["force"], 0.0, 0.0])
-        com_before = self._com
-        ok = sim.step(tau, base_wrench=wrench)
-        self._steps += 1
-        self._com = sim.report[k.R_COM : k.R_COM + 2].copy()
-        obs = self._get_obs()
+            work[k.W_WRENCH] = push["force"]
         terms = self._terms
-        k.env_step_terms(
-            sim._x, com_before, self._com_ref, self._jerk, sim.config.friction_coefficient, self.control_period,
-            self._obs64, OBS_LOW64, OBS_HIGH64, terms,
+        status = k.env_control_step(
+            self.model.packed, sim._sp, sim._x, sim.terms.buffer, action, self.torque_limits, work, self._obs64,
+            OBS_BOUNDS64, terms,
         )  # fmt: skip
-        self._state_sq_sum += terms[k.E_STATE_SQ]
+        if status < 0:
+            raise ValueError(f"action must be finite, got {action.tolist()}")
+        ok = sim.finish_step(status)
+        self._steps += 1
+        obs = self._obs64.astype(np.float32) if self._sensors is None else self._get_obs()
+        state_sq, snap_sq = terms[k.E_STATE_SQ], terms[k.E_SNAP_SQ]
+        self._state_sq_sum += state_sq
         self._snap_sq_sum += self._last_snap_sq
-        self._last_snap_sq = terms[k.E_SNAP_SQ]
+        self._last_snap_sq = snap_sq
         w = self.reward_weights
-        reward_info = {
-            "reward_alive": w["alive"],
-            "reward_state": -w["state"] * terms[k.E_STATE_SQ],
-            "reward_snap": -w["snap"] * terms[k.E_SNAP_SQ],
-        }
-        reward = reward_info["reward_alive"] + reward_info["reward_state"] + reward_info["reward_snap"]
-        why = self._termination_reason(ok, terms)
+        r_state, r_snap = -w["state"] * state_sq, -w["snap"] * snap_sq
+        reward = w["alive"] + r_state + r_snap
+        fall = self.fall
+        normal = ok and terms[k.E_TILT] <= fall.max_base_tilt and terms[k.E_COM_Z] >= fall.min_com_height
+        why = "" if normal and terms[k.E_IN_BOUNDS] == 1.0 else self._termination_reason(ok, terms)
         terminated = bool(why)
         n = self._steps
         info = self._state_info(terms)
         info.update(
-            reward_info,
-            action_clipped=clipped == 1,
+            reward_alive=w["alive"],
+            reward_state=r_state,
+            reward_snap=r_snap,
+            action_clipped=terms[k.E_CLIPPED] == 1.0,
             diverged=not ok,
             fell=ok and terminated,
             termination_reason=why,
@@ -444,8 +451,8 @@ class VisoElasticBalanceEnv(gym.Env):
         sim = self._sim
         terms = self._terms
         k.env_step_terms(
-            sim._x, self._com, self._com_ref, self._jerk.copy(), sim.config.friction_coefficient, self.control_period,
-            self._obs64, OBS_LOW64, OBS_HIGH64, terms,
+            sim._x, self._com, self._com_ref, self._work[k.W_JERK : k.W_JERK + 2].copy(),
+            sim.config.friction_coefficient, self.control_period, self._obs64, OBS_LOW64, OBS_HIGH64, terms,
         )  # fmt: skip
         terms[k.E_SNAP_Y : k.E_SNAP_SQ + 1] = 0.0  # no step yet
         return {"factors": dict(self.factors), **self._state_info(terms)}

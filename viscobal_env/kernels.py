@@ -606,7 +606,8 @@ E_SAT = 7  # (2,) friction-cone saturation, left, right (1/0)
 E_CONTACT = 9  # (2,) in contact, left, right (1/0)
 E_COM, E_VCOM, E_ACOM, E_JCOM = 11, 13, 15, 17  # (2,) each: the CoM state after the step
 E_FORCES = 19  # (4,) contact forces
-ENV_OUT_SIZE = 23
+E_CLIPPED = 23  # 1 if the action was clipped to [-1, 1]
+ENV_OUT_SIZE = 24
 
 
 @njit(cache=True, error_model="numpy")
@@ -681,3 +682,45 @@ def env_action_torques(action, limits, tau):
             clipped = 1
         tau[i] = a * limits[i]
     return clipped
+
+
+#: Env workspace layout for ``env_control_step``: CoM reference (2), previous jerk (2), push
+#: wrench (3: world F_y, F_z [N], M_x [N m]), log10 alpha, friction coefficient, control period.
+W_COM_REF, W_JERK, W_WRENCH, W_LOG10_ALPHA, W_MU, W_DT = 0, 2, 4, 7, 8, 9
+ENV_WORK_SIZE = 10
+
+
+@njit(cache=True, error_model="numpy")
+def env_control_step(p, sp, x, terms, action, limits, work, obs, bounds, out):
+    """One env step in one call: action -> command, ``control_step``, observation, post-step terms.
+
+    The command is clip(action, -1, 1) * limits on the joints and the world wrench mapped to
+    the base's generalised force, R(theta)^T (F_y, F_z) and M_x. ``work`` is the env workspace
+    (``W_*`` offsets; its previous jerk is updated), ``bounds`` the (2, 23) observation
+    envelope. ``obs`` receives the exact observation (``env_observation``) and ``out`` the
+    ``env_step_terms`` block, plus ``E_CLIPPED``.
+
+    Returns:
+        -1 for a non-finite action (nothing is changed), else the ``control_step`` status.
+    """
+    for i in range(4):
+        if not np.isfinite(action[i]):
+            return -1
+    cmd = x[X_CMD : X_CMD + 7]
+    clipped = env_action_torques(action, limits, cmd[3:7])
+    c = x[X_Q + 2]
+    s = x[X_Q + 3]
+    cmd[0] = c * work[W_WRENCH] + s * work[W_WRENCH + 1]
+    cmd[1] = -s * work[W_WRENCH] + c * work[W_WRENCH + 1]
+    cmd[2] = work[W_WRENCH + 2]
+    com_before = np.empty(2)
+    com_before[0] = x[X_REPORT + R_COM]
+    com_before[1] = x[X_REPORT + R_COM + 1]
+    status = control_step(p, sp, x, terms)
+    env_observation(x, work[W_LOG10_ALPHA], obs)
+    env_step_terms(
+        x, com_before, work[W_COM_REF : W_COM_REF + 2], work[W_JERK : W_JERK + 2], work[W_MU], work[W_DT], obs,
+        bounds[0], bounds[1], out,
+    )  # fmt: skip
+    out[E_CLIPPED] = clipped
+    return status

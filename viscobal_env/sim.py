@@ -192,10 +192,7 @@ class Simulator:
             SimulationDiverged: stepping after a divergence, or before ``reset``.
             DimensionError, ValueError: tau or base_wrench of the wrong shape or non-finite.
         """
-        if self.diverged or not self._is_reset:
-            raise SimulationDiverged(
-                f"cannot step: {self.divergence_reason or 'the simulator was never reset'}; call reset()"
-            )
+        self.check_steppable()
         if type(tau) is not np.ndarray or tau.dtype != np.float64:
             tau = np.asarray(tau, dtype=np.float64)
         if tau.shape != (4,):
@@ -214,6 +211,21 @@ class Simulator:
         if status == k.STATUS_NONFINITE_INPUT:
             name = "tau" if not np.all(np.isfinite(tau)) else "base_wrench"
             raise ValueError(f"{name} must be finite, got {cmd[3:].tolist() if name == 'tau' else cmd[:3].tolist()}")
+        return self.finish_step(status)
+
+    def check_steppable(self) -> None:
+        """Raise ``SimulationDiverged`` unless the simulator may step (reset, not diverged)."""
+        if self.diverged or not self._is_reset:
+            raise SimulationDiverged(
+                f"cannot step: {self.divergence_reason or 'the simulator was never reset'}; call reset()"
+            )
+
+    def finish_step(self, status: int) -> bool:
+        """Bookkeeping after a compiled control step (time, step count, divergence).
+
+        Used by ``step`` and by callers that run ``kernels.control_step`` inside a larger
+        compiled call (the Gymnasium env). Returns False if the step diverged.
+        """
         done = int(self._report[k.R_SUBSTEPS])
         self.time += done * self.config.sub_dt
         self.steps += 1
