@@ -328,30 +328,9 @@ class BipedRenderer:
         self._tick_font = 0.75 * font
         self._tick_labels: list = []
         # Time and forces change every frame; the label is drawn into the cached background.
-        self._text = ax.text(
-            0.02,
-            0.98,
-            "",
-            transform=ax.transAxes,
-            ha="left",
-            va="top",
-            fontsize=font,
-            family="monospace",
-            zorder=10,
-            linespacing=1.3,
-        )
-        self._label = ax.text(
-            0.02,
-            0.98,
-            "",
-            transform=ax.transAxes,
-            ha="left",
-            va="top",
-            fontsize=font,
-            family="monospace",
-            zorder=10,
-            linespacing=1.3,
-        )
+        text_style = dict(transform=ax.transAxes, ha="left", va="top", fontsize=font, family="monospace", zorder=10)
+        self._text = ax.text(0.02, 0.98, "", linespacing=1.3, **text_style)
+        self._label = ax.text(0.02, 0.98, "", linespacing=1.3, **text_style)
         # Static texts: drawn into the cached background only.
         for z_axes, text, color in (
             (0.98, "force arrows: 1 m = 1000 N", _FORCE),
