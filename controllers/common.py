@@ -31,4 +31,4 @@ def equilibrium_torques(model: BipedModel, q: np.ndarray) -> tuple[np.ndarray, n
     """
     terms = model.terms(q, np.zeros(7))
     f = np.linalg.lstsq(terms.Jc[:, :3].T, terms.h[:3], rcond=None)[0]
-    return f, (terms.h - terms.Jc.T @ f)[3:]
+    return f, model.static_torques(q, f)

@@ -211,6 +211,30 @@ def bench_env_step_tsid_adm(runs: int) -> list[float]:
     return _env_step_times(env, lambda obs, start: policy.predict(obs, episode_start=np.array([start]))[0], 50 * runs)
 
 
+def bench_env_render_rgb_array(runs: int) -> list[float]:
+    """One ``render()`` of a 480 x 480 rgb_array frame while the robot moves (soft ground)."""
+    import gymnasium as gym
+    import numpy as np
+
+    import viscobal_env  # noqa: F401
+
+    env = gym.make("VisoElasticBalance-v0", render_mode="rgb_array", stiffness_range=(0.01, 0.01))
+    env.reset(seed=0)
+    action = np.zeros(4, dtype=np.float32)
+    action[[1, 3]] = -214.5 / 1500.0
+    out = []
+    for _ in range(runs):
+        for _ in range(5):
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        t0 = time.perf_counter()
+        env.render()
+        out.append(time.perf_counter() - t0)
+    env.close()
+    return out
+
+
 def bench_hopper_v5_step(runs: int) -> list[float]:
     """Gymnasium's MuJoCo Hopper-v5 step with a zero action, for comparison.
 
@@ -238,6 +262,7 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
     "env": {
         "env_step": bench_env_step,
         "env_step_tsid-adm": bench_env_step_tsid_adm,
+        "env_render_rgb_array": bench_env_render_rgb_array,
         "hopper_v5_step": bench_hopper_v5_step,
     },
 }

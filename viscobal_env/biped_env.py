@@ -398,10 +398,9 @@ class VisoElasticBalanceEnv(gym.Env):
     def _termination_reason(self, ok: bool, terms: np.ndarray) -> str:
         if not ok:
             return self._sim.divergence_reason
-        if terms[k.E_TILT] > self.fall.max_base_tilt:
-            return f"base tilt {terms[k.E_TILT]:.3f} rad > max_base_tilt {self.fall.max_base_tilt} rad"
-        if terms[k.E_COM_Z] < self.fall.min_com_height:
-            return f"CoM height {terms[k.E_COM_Z]:.3f} m < min_com_height {self.fall.min_com_height} m"
+        fell = self.fall.why_fallen(self._sim.q, terms[k.E_COM_Z])
+        if fell:
+            return fell
         if terms[k.E_IN_BOUNDS] == 0.0:
             return "the observation left its physical envelope (observation_space bounds)"
         return ""

@@ -667,6 +667,20 @@ def env_step_terms(x, com_before, com_ref, jerk_prev, mu, dt, obs, obs_low, obs_
 
 
 @njit(cache=True, error_model="numpy")
+def set_base_command(x, wrench):
+    """Write a world wrench (F_y [N], F_z [N], M_x [N m]) on the base origin into the command.
+
+    The base velocity is in the base frame, so the generalised force is R(theta)^T (F_y, F_z)
+    and M_x.
+    """
+    c = x[X_Q + 2]
+    s = x[X_Q + 3]
+    x[X_CMD] = c * wrench[0] + s * wrench[1]
+    x[X_CMD + 1] = -s * wrench[0] + c * wrench[1]
+    x[X_CMD + 2] = wrench[2]
+
+
+@njit(cache=True, error_model="numpy")
 def env_action_torques(action, limits, tau):
     """Write clip(action, -1, 1) * limits into tau; return 1 if clipped, -1 if non-finite, else 0."""
     clipped = 0
@@ -694,8 +708,8 @@ ENV_WORK_SIZE = 10
 def env_control_step(p, sp, x, terms, action, limits, work, obs, bounds, out):
     """One env step in one call: action -> command, ``control_step``, observation, post-step terms.
 
-    The command is clip(action, -1, 1) * limits on the joints and the world wrench mapped to
-    the base's generalised force, R(theta)^T (F_y, F_z) and M_x. ``work`` is the env workspace
+    The command is clip(action, -1, 1) * limits on the joints and the world wrench on the base
+    (``set_base_command``). ``work`` is the env workspace
     (``W_*`` offsets; its previous jerk is updated), ``bounds`` the (2, 23) observation
     envelope. ``obs`` receives the exact observation (``env_observation``) and ``out`` the
     ``env_step_terms`` block, plus ``E_CLIPPED``.
@@ -706,13 +720,8 @@ def env_control_step(p, sp, x, terms, action, limits, work, obs, bounds, out):
     for i in range(4):
         if not np.isfinite(action[i]):
             return -1
-    cmd = x[X_CMD : X_CMD + 7]
-    clipped = env_action_torques(action, limits, cmd[3:7])
-    c = x[X_Q + 2]
-    s = x[X_Q + 3]
-    cmd[0] = c * work[W_WRENCH] + s * work[W_WRENCH + 1]
-    cmd[1] = -s * work[W_WRENCH] + c * work[W_WRENCH + 1]
-    cmd[2] = work[W_WRENCH + 2]
+    clipped = env_action_torques(action, limits, x[X_CMD + 3 : X_CMD + 7])
+    set_base_command(x, work[W_WRENCH : W_WRENCH + 3])
     com_before = np.empty(2)
     com_before[0] = x[X_REPORT + R_COM]
     com_before[1] = x[X_REPORT + R_COM + 1]

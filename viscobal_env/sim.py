@@ -202,11 +202,7 @@ class Simulator:
         if base_wrench is None:
             cmd[0] = cmd[1] = cmd[2] = 0.0
         else:
-            w = as_vector("base_wrench", base_wrench, 3, "N, N, N m")
-            c, s = self._q[2], self._q[3]
-            cmd[0] = c * w[0] + s * w[1]  # R(theta)^T F: generalised force on base-frame velocity
-            cmd[1] = -s * w[0] + c * w[1]
-            cmd[2] = w[2]
+            k.set_base_command(self._x, as_vector("base_wrench", base_wrench, 3, "N, N, N m"))
         status = k.control_step(self.model.packed, self._sp, self._x, self.terms.buffer)
         if status == k.STATUS_NONFINITE_INPUT:
             name = "tau" if not np.all(np.isfinite(tau)) else "base_wrench"
