@@ -1,4 +1,4 @@
-"""Adm-Ctrl: force distribution, admittance, per-limb IK and stiff joint PD (reference-facts 3.2).
+"""Adm-Ctrl: force distribution, admittance, per-limb IK and stiff joint PD (docs/model.md §3.2).
 
 Each control step, with gains (K_p^m, K_d^m) on the momentum, K_f the admittance and
 (K_p^pos, K_d^pos) = (kp_bar, kd_bar) diag(M0)_j the joint PD:

@@ -1,4 +1,4 @@
-"""Ingredients every balance controller of the study shares (reference-facts 3.0)."""
+"""Ingredients every balance controller of the study shares (docs/model.md §3.0)."""
 
 from __future__ import annotations
 

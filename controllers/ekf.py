@@ -1,6 +1,6 @@
 """Momentum EKF: filtered CoM, CoM velocity, angular momentum, contact forces and their rates.
 
-The published estimator (reference-facts 4.1, paper Appendix B), a drop-in alternative to
+The published estimator (docs/model.md §4.1, paper Appendix B), a drop-in alternative to
 ``KinematicEstimator`` for the noisy runs.
 
 State, measurement and input (2-D, forces ordered (L y, L z, R y, R z))::
@@ -595,7 +595,7 @@ class MomentumEKF:
         )
 
     def _fill_constant_matrices(self) -> None:
-        """F's linear blocks, Q, H and R (reference-facts 4.1)."""
+        """F's linear blocks, Q, H and R (docs/model.md §4.1)."""
         p, m = self.params, self.mass
         dt = p.dt
         F = self._F

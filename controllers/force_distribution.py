@@ -1,4 +1,4 @@
-"""Desired contact forces from a desired momentum rate (Adm-Ctrl and TSID-Adm, reference-facts 3.2).
+"""Desired contact forces from a desired momentum rate (Adm-Ctrl and TSID-Adm, docs/model.md §3.2).
 
 With momentum gains (K_p^m, K_d^m), the estimated CoM c, c', angular momentum l and base angle
 theta (l^Sigma = I_c theta, references 0 except c*):

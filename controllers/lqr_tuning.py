@@ -1,4 +1,4 @@
-"""Offline LQR design of the balance gains of the four controllers (reference-facts section 5).
+"""Offline LQR design of the balance gains of the four controllers (docs/model.md §5).
 
 Every tuned controller reduces, per CoM axis (and for the angular momentum, with the same
 gains), to a scalar chain of n integrators driven by the top derivative of the tracking error
@@ -126,7 +126,7 @@ class TsidFlexKGains(_Gains):
 
 @dataclass(frozen=True, kw_only=True)
 class TsidAdmGains(_Gains):
-    """Gains of TSID-Adm (position-form admittance, reference-facts 3.3).
+    """Gains of TSID-Adm (position-form admittance, docs/model.md §3.3).
 
     p_d = p_0 - K_f (f_d - f),  p''* = K_p^adm (p_d - p) - K_d^adm p',  and the desired
     forces f_d track c''_d = -K_p^m e - K_d^m e'. ``kf`` is one scalar applied to all four
@@ -149,7 +149,7 @@ def _hand_tuned_design() -> dict[str, Any]:
 
 @dataclass(frozen=True, kw_only=True)
 class AdmCtrlGains(_Gains):
-    """Hand-tuned gains of Adm-Ctrl, the same for every stiffness (reference-facts 3.2).
+    """Hand-tuned gains of Adm-Ctrl, the same for every stiffness (docs/model.md §3.2).
 
     c''_d = -K_p^m e - K_d^m e';  p'_d = -K_f (f_d - f);  joint PD with
     K_p^pos = kp_bar diag(M0) and K_d^pos = kd_bar diag(M0). ``to_array`` gives the
@@ -282,7 +282,7 @@ def design_tsid_rigid(w_u: float) -> TsidRigidGains:
 
 
 def design_tsid_adm(w_u: float, *, stiffness: float, c: float = TSID_ADM_FORCE_GAIN_CONSTANT) -> TsidAdmGains:
-    """TSID-Adm gains from the 4th-order LQR gain K = (K1, K2, K3, K4) (reference-facts 5.2).
+    """TSID-Adm gains from the 4th-order LQR gain K = (K1, K2, K3, K4) (docs/model.md §5.2).
 
     With the position-form admittance, B ~ 0 and inactive friction cones, the CoM obeys
     c'''' = -c K_p^adm (K_p^m e + K_d^m e') - (1 + c) K_p^adm c'' - K_d^adm c''' with
@@ -367,7 +367,7 @@ def expected_costs(
     dt: float = 1.0e-3,
     n: int = 6000,
 ) -> dict[str, float]:
-    """Costs the linear model predicts for a 4th-order gain (reference-facts 5.3 and 6.3).
+    """Costs the linear model predicts for a 4th-order gain (docs/model.md §5.3 and 6.3).
 
     The closed loop x' = (A - B K) x is sampled exactly, x_{k+1} = expm(dt (A - B K)) x_k,
     for k = 0..n-1 from x_0 = x0, and with T = n dt:
@@ -529,7 +529,7 @@ def _table(title: str, header: Sequence[str], rows: Sequence[Sequence[str]]) -> 
 
 
 def format_tables(*, stiffness_multipliers: Sequence[float] = STIFFNESS_MULTIPLIERS) -> str:
-    """The gain tables (reference-facts 5.1, 5.2) and the expected costs (5.3) as plain text.
+    """The gain tables (docs/model.md §5.1, 5.2) and the expected costs (5.3) as plain text.
 
     Args:
         stiffness_multipliers: the alphas > 0 whose TSID-Adm force gain K_f is listed.

@@ -8,7 +8,7 @@ forces ordered (f_y^L, f_z^L, f_y^R, f_z^R), 4 joint torques) by solving
                 l <= G x <= u                     (optional)
 
 where W_i = diag(w_i) multiplies the residual rows, so the quadratic weight is w_i^2
-(reference-facts 3.0), and eps = 1e-8 is the Tikhonov term the published code adds. Up to a
+(docs/model.md §3.0), and eps = 1e-8 is the Tikhonov term the published code adds. Up to a
 constant and a factor 1/2 the cost is the standard form
 
     1/2 x^T H x + g^T x,    H = sum_i A_i^T W_i^2 A_i + eps I,    g = -sum_i A_i^T W_i^2 b_i,
@@ -53,7 +53,7 @@ Both solvers return multipliers with the sign convention H x + g + A^T y = 0 (y 
 active upper bound, y < 0 on an active lower bound), so ``EqualityQP.multipliers`` and
 ``InequalityQP.multipliers`` read the same way.
 
-The friction cone of each foot (mu = 0.3, f_min = 10 N, reference-facts 3.0) is
+The friction cone of each foot (mu = 0.3, f_min = 10 N, docs/model.md §3.0) is
 f_y - mu f_z <= 0, -f_y - mu f_z <= 0, -f_z <= -f_min (``friction_cone_rows``).
 """
 

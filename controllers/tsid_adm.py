@@ -1,4 +1,4 @@
-"""TSID-Adm: desired forces, admittance on the contact deflection, inverse dynamics (reference-facts 3.3).
+"""TSID-Adm: desired forces, admittance on the contact deflection, inverse dynamics (docs/model.md §3.3).
 
 Each control step, with gains (K_p^adm, K_d^adm, K_p^m, K_d^m, K_f = c / K):
 
@@ -49,7 +49,7 @@ class TsidAdm:
     """The published TSID-Adm controller.
 
     Args:
-        gains: the LQR-mapped gains (reference-facts 5.2).
+        gains: the LQR-mapped gains (docs/model.md §5.2).
         model: the robot model (assumed perfect).
         contact_stiffness: K the controller assumes for the ground [N/m].
         admittance: "position" (published code) or "velocity" (the paper's equations).

@@ -1,4 +1,4 @@
-"""TSID-Flex-K: 4th-order feedback linearisation through the contact stiffness (reference-facts 3.4, 3.5).
+"""TSID-Flex-K: 4th-order feedback linearisation through the contact stiffness (docs/model.md §3.4, 3.5).
 
 The contact force of a stiff-enough spring follows the foot: f = -K p, so f'' = -K p'' =
 -K (Jc v' + Jc' v), and the CoM snap and the angular momentum's third derivative are affine in
@@ -58,7 +58,7 @@ VIOLATION_MARGIN = 1e-6  # added to the limit of rows that already violate it
 
 
 def viability_upper_bounds(s, ds, s_max, a_max, horizon):
-    """Upper bounds U on s'' keeping each row s <= s_max reachable-safe (reference-facts 3.5).
+    """Upper bounds U on s'' keeping each row s <= s_max reachable-safe (docs/model.md §3.5).
 
     Per row, with Delta the horizon:
 

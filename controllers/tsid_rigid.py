@@ -1,4 +1,4 @@
-"""TSID-Rigid: task-space inverse dynamics that assumes rigid contacts (reference-facts 3.1).
+"""TSID-Rigid: task-space inverse dynamics that assumes rigid contacts (docs/model.md §3.1).
 
 Decision variables x = (v' [7], f [4], tau [4]). Each control step solves
 

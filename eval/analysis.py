@@ -3,8 +3,8 @@
 A *point* is one controller at one gain set in one cell (scenario). Noiseless cells have one
 run per point; noisy cells one run per seed. A noisy point counts as stable when it is stable
 for every seed, and its costs are the means over the seeds (with their standard deviations);
-``stable_seeds`` says for how many seeds it was stable. Pareto optimality (reference-facts
-6.5): a stable point is optimal unless another stable point of any controller in the same
+``stable_seeds`` says for how many seeds it was stable. Pareto optimality (docs/model.md
+§6.5): a stable point is optimal unless another stable point of any controller in the same
 cell has both a strictly lower state cost and a strictly lower snap cost.
 """
 
@@ -105,7 +105,7 @@ def _pc(text, low, high=None):
     return PaperCount(text, low, low if high is None else high)
 
 
-#: reference-facts section 7, read as ranges of stable gain sets (out of 7, Adm-Ctrl out of 1).
+#: docs/model.md §7, read as ranges of stable gain sets (out of 7, Adm-Ctrl out of 1).
 PAPER_STABILITY: dict[tuple[str, str], PaperCount] = {
     ("soft", "tsid-rigid"): _pc("1/7", 1),
     ("soft", "adm-ctrl"): _pc("1/1", 1),

@@ -1,4 +1,4 @@
-"""The paper's comparison grid (reference-facts 6) as a list of independent, deterministic runs.
+"""The paper's comparison grid (docs/model.md §6) as a list of independent, deterministic runs.
 
 A run is a ``RunSpec``: controller x gain set x scenario x seed, 6 s from the paper's initial
 state. ``execute(spec)`` is a pure function of the spec (all noise from
@@ -28,7 +28,7 @@ FIGURE6_CELLS = tuple(f"{g}{n}" for n in ("", "-noisy") for g in GROUNDS)
 FIGURE8_CELL = "soft-noisy-no-coulomb"
 CONTROLLER_ORDER = ("tsid-rigid", "adm-ctrl", "tsid-adm", "tsid-flex-k")
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
-#: Friction coefficient of the cone monitor (reference-facts 2.3); f_min is not used there.
+#: Friction coefficient of the cone monitor (docs/model.md §2.3); f_min is not used there.
 MONITOR_MU = 0.3
 
 

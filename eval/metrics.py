@@ -1,4 +1,4 @@
-"""The paper's scores of one run (reference-facts 6.3, 6.4), from the noise-free 1 kHz log.
+"""The paper's scores of one run (docs/model.md §6.3, 6.4), from the noise-free 1 kHz log.
 
 With samples i = 0 .. N-1 taken at the start of each control step (T = N dt), the CoM
 reference c* and the logged CoM jerk j_i (the simulator's force-based finite difference):
@@ -9,7 +9,7 @@ reference c* and the logged CoM jerk j_i (the simulator's force-based finite dif
     peak jerk    = max_i,axis |j_i|                         [m/s^3]
 
 Both costs are RMS values over time of 2-D norms (y and z), as the published figures used;
-the paper's Eq. (31)/(32) write sums with stale weights (reference-facts 6.3, 8.11).
+the paper's Eq. (31)/(32) write sums with stale weights (docs/model.md §6.3, 8.11).
 A run is unstable when it did not complete (QP failure, divergence, fall), when any logged
 value is non-finite, or when its state cost exceeds 0.07 m (the edge of Figure 6).
 """

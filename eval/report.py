@@ -16,7 +16,7 @@ KNOWN_DEVIATIONS = [
         "Where TSID-Rigid's count differs by one from the paper's, its failing sets fail by divergence "
         "(legs folding, knees running away), as the published runs crashed in quadprog; the boundary "
         "between stable and unstable gain sets depends on the inertial parameters that are not public "
-        "(reference-facts 1.4), see the sensitivity section below when present."
+        "(docs/model.md §1.4), see the sensitivity section below when present."
     ),
     (
         "TSID-Flex-K's snap costs on soft noiseless ground are 1.7-4.8x its linear-model expectation "
@@ -93,7 +93,7 @@ def write_report(
         "## Stable gain sets per cell",
         "",
         "A noisy point is stable when it is stable for every seed (QP solved, finite, state cost",
-        "<= 0.07 m); ✓/✗ compare with the paper's statement (reference-facts §7).",
+        "<= 0.07 m); ✓/✗ compare with the paper's statement (docs/model.md §7).",
         "",
         *stability,
         "",

@@ -1,6 +1,6 @@
 """Sensitivity of the stability counts to the model parameters that are not public.
 
-The HRP-2 link inertias and COM positions are proposals (reference-facts 1.4). Each variant
+The HRP-2 link inertias and COM positions are proposals (docs/model.md §1.4). Each variant
 below changes one of them (keeping the total mass; the leg-COM variants keep the CoM height at
 about 0.53 m, 4.15264 a + 3.49524 b = 0.929); the simulator and the controller both use the
 variant, since the study assumes a perfect model. For each variant the stable gain sets of
@@ -26,7 +26,7 @@ from viscobal_env.sim import Simulator
 
 #: Variant name -> BipedParams field overrides.
 VARIANTS: dict[str, dict[str, float]] = {
-    "proposal (reference-facts 1.4)": {},
+    "proposal (docs/model.md §1.4)": {},
     "base inertia 0.9 kg m^2": {"base_inertia": 0.9},
     "base inertia 1.4 kg m^2": {"base_inertia": 1.4},
     "upper-body COM 2 cm forward (+y)": {"base_com_y": 0.02},

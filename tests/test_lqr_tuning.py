@@ -1,4 +1,4 @@
-"""Offline gain design against closed forms and the tables of reference-facts sections 5.1-5.3."""
+"""Offline gain design against closed forms and the tables of docs/model.md §§5.1-5.3."""
 
 import json
 import math
@@ -10,7 +10,7 @@ import pytest
 from controllers import lqr_tuning as lt
 from viscobal_env.config import SimConfig
 
-# reference-facts 5.1: w_u -> (K_p, K_d, K_a, K_j) of the 4th-order integrator LQR.
+# docs/model.md §5.1: w_u -> (K_p, K_d, K_a, K_j) of the 4th-order integrator LQR.
 FLEX_K_TABLE = {
     1e-6: (1000.0, 464.687, 107.967, 14.6947),
     1e-7: (3162.28, 1101.95, 191.995, 19.5957),
@@ -20,7 +20,7 @@ FLEX_K_TABLE = {
     1e-11: (316228.0, 34846.9, 1919.98, 61.9678),
     1e-12: (1e6, 82634.3, 3414.21, 82.6343),
 }
-# reference-facts 5.1: TSID-Rigid (K_p, K_d), in the order of TSID_RIGID_WU.
+# docs/model.md §5.1: TSID-Rigid (K_p, K_d), in the order of TSID_RIGID_WU.
 RIGID_TABLE = [
     (5.62341, 3.35363),
     (8.25404, 4.06301),
@@ -30,7 +30,7 @@ RIGID_TABLE = [
     (38.3119, 8.75350),
     (56.2341, 10.6051),
 ]
-# reference-facts 5.2: w_u -> (K_p^adm, K_d^adm, K_p^m, K_d^m).
+# docs/model.md §5.2: w_u -> (K_p^adm, K_d^adm, K_p^m, K_d^m).
 ADM_TABLE = {
     1e-6: (1.06898, 14.6947, 9.35472, 4.34701),
     1e-7: (1.90094, 19.5957, 16.6353, 5.79684),
@@ -40,7 +40,7 @@ ADM_TABLE = {
     1e-11: (19.0097, 61.9678, 166.352, 18.3312),
     1e-12: (33.8041, 82.6343, 295.822, 24.4451),
 }
-# reference-facts 5.3: w_u -> (state cost [m], snap cost [m/s^4], peak jerk [m/s^3]).
+# docs/model.md §5.3: w_u -> (state cost [m], snap cost [m/s^4], peak jerk [m/s^3]).
 COST_TABLE = {
     1e-6: (6.08e-3, 4.73, 2.31),
     1e-7: (3.95e-3, 9.72, 4.11),

@@ -114,7 +114,7 @@ class VisoElasticBalanceEnv(gym.Env):
     the last step, whether terminated or truncated, holds the episode's costs.
 
     ## Starting State
-    The study's start (reference-facts 2.7) on ground of the drawn stiffness; the initial
+    The study's start (docs/model.md §2.7) on ground of the drawn stiffness; the initial
     velocity is the study's, scaled to the drawn CoM speed and direction.
 
     ## Episode End

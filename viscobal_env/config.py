@@ -1,4 +1,4 @@
-"""Simulator configuration: contact law, time stepping, torque pipeline (reference-facts section 2)."""
+"""Simulator configuration: contact law, time stepping, torque pipeline (docs/model.md §2)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Run one episode of a controller on the simulator and log it at the control rate.
 
-Logging follows the published analysis (reference-facts 6.3): sample i is taken at the start of
+Logging follows the published analysis (docs/model.md §6.3): sample i is taken at the start of
 control step i, before the simulator advances; sample 0 is the initial state. A run of N steps
 therefore has N + 1 state samples and N commands. The CoM acceleration, jerk and snap at
 sample i > 0 are the simulator's finite differences over step i - 1; at sample 0 the

@@ -423,7 +423,7 @@ def control_step(p, sp, x, terms):
     ``x`` is the flat simulator state (``X_*`` offsets); the command is read from x[X_CMD:].
     On entry ``terms`` must hold ``rigid_body_terms(q, v, full=True)``; on exit it holds the
     terms of the new state (so the next call starts without recomputing them).
-    Each sub-step of length dt (reference-facts 2.1, 2.5):
+    Each sub-step of length dt (docs/model.md §2.1, 2.5):
 
     1. u = LPF(cmd) if the torque filter is on (first-order Tustin, tau_f = 1/(2 pi f_c))::
 
@@ -441,7 +441,7 @@ def control_step(p, sp, x, terms):
     A non-finite new state stops the step before it is committed (status 1); a contact force
     beyond the bound stops it after (status 2). A non-finite command is refused (status 3).
     After the sub-steps, the report receives the CoM state and the finite-difference
-    derivatives of reference-facts 2.4 over the control period.
+    derivatives of docs/model.md §2.4 over the control period.
 
     Returns:
         A status code, ``STATUS_OK`` on success.

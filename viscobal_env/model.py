@@ -92,7 +92,7 @@ class BipedModel:
 
     Args:
         params: geometry and inertia; defaults to the published model with the proposals of
-            reference-facts 1.4.
+            docs/model.md §1.4.
     """
 
     nq = NQ

@@ -1,4 +1,4 @@
-"""Geometry and inertia of the reduced planar HRP-2 biped (reference-facts section 1).
+"""Geometry and inertia of the reduced planar HRP-2 biped (docs/model.md §1).
 
 Coordinates (all in the world Y-Z plane, Z up, rotations positive about world +X so that
 +Y turns toward +Z):
@@ -31,9 +31,9 @@ import numpy as np
 
 from viscobal_env._validate import check_finite, check_nonnegative, check_positive
 
-#: Total mass of the published model, pinocchio ``data.mass[0]`` [kg] (reference-facts 1.3).
+#: Total mass of the published model, pinocchio ``data.mass[0]`` [kg] (docs/model.md §1.3).
 PUBLISHED_TOTAL_MASS = 47.21657633
-#: Sourced hrp2_14 link masses [kg] (reference-facts 1.4).
+#: Sourced hrp2_14 link masses [kg] (docs/model.md §1.4).
 THIGH_MASS = 2.07632
 SHANK_MASS = 1.74762
 #: Base height of the model's reference configuration ``robot.q0`` [m].
@@ -53,7 +53,7 @@ NU = 4
 class BipedParams:
     """Every geometric and inertial parameter of the reduced biped.
 
-    Status of each value (reference-facts 1.4): *sourced* means taken from the published code
+    Status of each value (docs/model.md §1.4): *sourced* means taken from the published code
     or the hrp2_14 link masses, *inferred* means deduced from identities in the published
     numbers, *proposed* means not public and chosen so that the model CoM height at the
     reference posture is about 0.53 m, as all the study's controllers assume.
@@ -63,7 +63,7 @@ class BipedParams:
     base_mass: float = PUBLISHED_TOTAL_MASS - 2 * THIGH_MASS - 2 * SHANK_MASS  # [kg] sourced (difference)
     base_inertia: float = 1.15  # [kg m^2] about the COM, world X; proposed (HRP-2 upper-body yaw inertia)
     base_com_y: float = 0.0  # [m] in the base frame; proposed (HRP-2 forward offset, unknown)
-    base_com_z: float = 0.0  # [m] in the base frame; inferred (axis quirk, reference-facts 1.3)
+    base_com_z: float = 0.0  # [m] in the base frame; inferred (axis quirk, docs/model.md §1.3)
     thigh_mass: float = THIGH_MASS  # [kg] sourced
     thigh_inertia: float = 0.02  # [kg m^2] about the COM; proposed
     thigh_com_y: float = 0.0  # [m] outward (right: -Y) in the hip frame; proposed

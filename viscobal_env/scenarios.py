@@ -1,4 +1,4 @@
-"""The paper's test conditions by name (reference-facts 6.2): ground stiffness x sensing.
+"""The paper's test conditions by name (docs/model.md §6.2): ground stiffness x sensing.
 
 =====================  =====  =====================  ==========  ==============  =========
 name                   alpha  noise + EKF            torque LPF  joint Coulomb   paper use

@@ -1,4 +1,4 @@
-"""What the robot senses: the measurement record and the sensor-noise model (reference-facts 4.2).
+"""What the robot senses: the measurement record and the sensor-noise model (docs/model.md §4.2).
 
 The noise model corrupts the simulator's true (q, v, f, f') the way the published code did:
 

@@ -1,6 +1,6 @@
 """The visco-elastic contact simulator: one compiled call per 1 ms control step.
 
-Physics (reference-facts section 2): rigid-body dynamics of the reduced biped, point feet on
+Physics (docs/model.md §2): rigid-body dynamics of the reduced biped, point feet on
 linear spring-dampers (``kernels.contact_forces``), integrated with ``n_substeps`` sub-steps
 of a semi-implicit scheme (``kernels.control_step``); optional 30 Hz torque filter, joint
 Coulomb friction and passive joint springs inside the sub-steps; an external wrench on the
@@ -36,7 +36,7 @@ _STATUS_TEXT = {
 
 
 def study_initial_state(model: BipedModel, config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The paper's initial state (reference-facts 2.7).
+    """The paper's initial state (docs/model.md §2.7).
 
     The start configuration of the published study with the base lowered by m g / (2 K_z), so
     that the springs carry the weight, and its start velocity projected on the contact null
