@@ -7,6 +7,11 @@ returns actions in [-1, 1] (torque / limit, clipped). It is stateful: ``episode_
 its EKF from that observation. One instance must not serve two concurrent evaluations.
 ``deterministic`` is accepted and ignored: the controllers are deterministic.
 
+When a controller fails (``ControllerFailure``, e.g. its QP has no solution), ``predict``
+does not raise: it returns an all-NaN action for that sub-env, the env's give-up signal (the
+env then terminates the episode with ``info["termination_reason"]`` = "policy-failed: ..."),
+and records why in ``failures[i]`` until that sub-env's next episode start.
+
 Example:
     >>> import gymnasium as gym, viscobal_env
     >>> from stable_baselines3.common.evaluation import evaluate_policy
@@ -24,11 +29,13 @@ import numpy as np
 
 from controllers.registry import check_controller_name, make_controller
 from viscobal_env.biped_env import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
+from viscobal_env.errors import ControllerFailure
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
 CONTROL_PERIOD = 1e-3  # [s]
 _INV_LIMITS = 1.0 / TORQUE_LIMITS
+_GIVE_UP = np.full(4, np.nan)  # the env's "cannot act" action
 
 
 _S = OBSERVATION_STRUCTURE
@@ -81,6 +88,7 @@ class ControllerPolicy:
         make_controller(controller, gain_index=gain_index, alpha=alpha or 1.0, estimator=estimator)  # validates
         self._controllers: list[Any] = []
         self._steps: list[int] = []
+        self.failures: list[str | None] = []
         self._model = BipedModel()
 
     def config(self) -> dict[str, Any]:
@@ -102,6 +110,7 @@ class ControllerPolicy:
         ctrl.reset(measurement_from_observation(obs, 0.0))
         self._controllers[i] = ctrl
         self._steps[i] = 0
+        self.failures[i] = None
 
     def torques(self, i: int, obs: np.ndarray) -> np.ndarray:
         """Joint torques of sub-env i for this observation [N m, N] (unclipped)."""
@@ -129,10 +138,21 @@ class ControllerPolicy:
         if len(self._controllers) != n:
             self._controllers = [None] * n
             self._steps = [0] * n
+            self.failures = [None] * n
         starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool).reshape(n)
         actions = np.empty((n, 4), dtype=np.float32)
         for i in range(n):
-            if starts[i] or self._controllers[i] is None:
-                self._start(i, batch[i])
-            actions[i] = np.clip(self.torques(i, batch[i]) * _INV_LIMITS, -1.0, 1.0)
+            actions[i] = self._act(i, batch[i], bool(starts[i]))
         return (actions[0] if single else actions), None
+
+    def _act(self, i: int, obs: np.ndarray, start: bool) -> np.ndarray:
+        """Sub-env i's action, or all-NaN (the give-up signal) once its controller failed."""
+        try:
+            if start or self._controllers[i] is None:
+                self._start(i, obs)
+            elif self.failures[i] is not None:
+                return _GIVE_UP
+            return np.clip(self.torques(i, obs) * _INV_LIMITS, -1.0, 1.0)
+        except ControllerFailure as exc:
+            self.failures[i] = f"{self.controller} failed at t = {self._steps[i] * CONTROL_PERIOD:.3f} s: {exc}"
+            return _GIVE_UP

@@ -81,10 +81,10 @@ from numba import njit
 
 from controllers.estimation import Estimate
 from viscobal_env import kernels as vk
-from viscobal_env._validate import check_nonnegative, check_positive
 from viscobal_env.errors import DimensionError
 from viscobal_env.model import BipedModel, ModelTerms
 from viscobal_env.sensors import Measurement
+from viscobal_env.validation import check_nonnegative, check_positive
 
 #: Sizes of the state, the measurement and the input.
 NX = 13

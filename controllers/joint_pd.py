@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from viscobal_env._validate import check_nonnegative
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
+from viscobal_env.validation import check_nonnegative
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -43,8 +43,8 @@ import numpy as np
 import scipy.linalg
 
 from viscobal_env import __version__
-from viscobal_env._validate import as_vector, check_nonnegative, check_positive
 from viscobal_env.errors import ConfigError
+from viscobal_env.validation import as_vector, check_nonnegative, check_positive
 
 #: w_u sweep of TSID-Flex-K and TSID-Adm: 1e-6, 1e-7, ..., 1e-12 [s^8].
 FLEX_K_WU = np.logspace(-6, -12, 7)

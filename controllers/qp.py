@@ -67,8 +67,8 @@ import osqp
 import scipy.sparse as sp
 
 from controllers.kernels import kkt_solve, working_set_solve
-from viscobal_env._validate import check_nonnegative, check_positive
 from viscobal_env.errors import DimensionError, SolverError
+from viscobal_env.validation import check_nonnegative, check_positive
 
 __all__ = [
     "OSQP_SETTINGS",

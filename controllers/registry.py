@@ -18,9 +18,9 @@ from controllers.lqr_tuning import NOMINAL_STIFFNESS, GainSet, load_gain_file, t
 from controllers.tsid_adm import TsidAdm
 from controllers.tsid_flex_k import TsidFlexK
 from controllers.tsid_rigid import TsidRigid
-from viscobal_env._validate import check_positive
 from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel
+from viscobal_env.validation import check_positive
 
 GAIN_FILE = Path(__file__).with_name("data") / "gains.json"
 

@@ -35,10 +35,10 @@ from controllers.force_distribution import ForceDistribution
 from controllers.kernels import admittance_foot_acceleration, least_squares_rows, tsid_equality_rows
 from controllers.lqr_tuning import TsidAdmGains
 from controllers.qp import EqualityQP
-from viscobal_env._validate import check_positive
 from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
+from viscobal_env.validation import check_positive
 
 N_X = 15
 W_POSTURE = 1e-3

@@ -45,10 +45,10 @@ from controllers.estimation import KinematicEstimator
 from controllers.kernels import flex_k_cone_rows, flex_k_task, least_squares_rows, tsid_equality_rows, viability_bounds
 from controllers.lqr_tuning import TsidFlexKGains
 from controllers.qp import InequalityQP, friction_cone_rows
-from viscobal_env._validate import check_positive
 from viscobal_env.model import BipedModel
 from viscobal_env.robot import REFERENCE_BASE_HEIGHT
 from viscobal_env.sensors import Measurement
+from viscobal_env.validation import check_positive
 
 N_X = 15
 W_POSTURE = 0.3

@@ -71,7 +71,16 @@ def test_tune_prints_tables_and_writes_the_gain_file(tmp_path, capsys):
     from controllers.lqr_tuning import load_gain_file
     from controllers.registry import GAIN_FILE
 
-    assert load_gain_file(out) == load_gain_file(GAIN_FILE)  # the packaged file is up to date
+    fresh, packaged = load_gain_file(out), load_gain_file(GAIN_FILE)
+    assert fresh.keys() == packaged.keys()
+    for name in fresh:  # the packaged file is up to date, to the accuracy of the Riccati solve
+        assert len(fresh[name]) == len(packaged[name])
+        for new, old in zip(fresh[name], packaged[name], strict=True):
+            assert new.alpha == old.alpha and new.gains.design == old.gains.design
+            # LAPACK builds differ in the last digits of the Riccati solution: 2.3e-9 relative was
+            # seen on another CPU at w_u = 1e-12, where the Hamiltonian's condition number is ~1e8;
+            # 1e-6 leaves three orders of margin and still catches any change of the design.
+            np.testing.assert_allclose(new.gains.to_array(), old.gains.to_array(), rtol=1e-6, atol=0, err_msg=name)
 
 
 def test_simulate_with_a_model_based_controller(tmp_path, capsys):

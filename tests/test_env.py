@@ -196,9 +196,9 @@ def test_residual_env_adds_the_scaled_residual_and_records_its_base():
     _, _, _, _, step_info = env.step(np.ones(4, dtype=np.float32))
     base = step_info["base_action"]
     assert np.all(np.abs(base) <= 1.0)
-    with pytest.raises(ValueError, match="residual_scale must be in"):
+    with pytest.raises(ValueError, match=r"residual_scale must be a finite number in \(0, 1\]"):
         gym.make("VisoElasticBalanceResidual-v0", residual_scale=2.0)
-    with pytest.raises(ValueError, match="unknown base_controller keys"):
+    with pytest.raises(ValueError, match=r"unknown base_controller key\(s\) \[.gains.\]"):
         gym.make("VisoElasticBalanceResidual-v0", base_controller={"gains": 1})
 
 
@@ -213,18 +213,22 @@ def test_rendered_frame_is_a_real_image(tmp_path):
 
 
 def test_bad_arguments_raise_clear_errors():
-    with pytest.raises(ValueError, match="stiffness_range must satisfy"):
+    with pytest.raises(
+        ValueError, match=r"stiffness_range must be a \(min, max\) pair with 0.0001 <= min <= max <= 100"
+    ):
         VisoElasticBalanceEnv(stiffness_range=(0.0, 1.0))
-    with pytest.raises(ValueError, match="noise_probability must be a probability"):
+    with pytest.raises(
+        ValueError, match=r"noise_probability must be a finite number in \[0, 1\] \(a probability\), got 2"
+    ):
         VisoElasticBalanceEnv(noise_probability=2)
     with pytest.raises(ValueError, match="coulomb must be one of"):
         VisoElasticBalanceEnv(coulomb="swapped")
     env = VisoElasticBalanceEnv()
-    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['stifness'\]"):
+    with pytest.raises(ValueError, match=r"unknown reset options key\(s\) \['stifness'\]"):
         env.reset(seed=0, options={"stifness": 0.1})
-    with pytest.raises(ValueError, match="unknown scenario"):
+    with pytest.raises(ValueError, match="option scenario must be one of"):
         env.reset(seed=0, options={"scenario": "squishy"})
-    with pytest.raises(ValueError, match="option stiffness must be a finite number > 0"):
+    with pytest.raises(ValueError, match=r"option stiffness must be a finite number in \[0.0001, 100\]"):
         env.reset(seed=0, options={"stiffness": -1.0})
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"action must have shape \(4,\)"):

@@ -10,6 +10,7 @@ __version__ = "0.1.0"
 ENV_ID = "VisoElasticBalance-v0"
 ENV_ALIAS = "ViscoElasticBalance-v0"
 RESIDUAL_ENV_ID = "VisoElasticBalanceResidual-v0"
+RESIDUAL_ENV_ALIAS = "ViscoElasticBalanceResidual-v0"
 MAX_EPISODE_STEPS = 6000  # 6 s of 1 ms control steps
 
 
@@ -23,12 +24,14 @@ def _register() -> None:
                 entry_point="viscobal_env.biped_env:VisoElasticBalanceEnv",
                 max_episode_steps=MAX_EPISODE_STEPS,
             )
-    if RESIDUAL_ENV_ID not in registry:
-        register(
-            id=RESIDUAL_ENV_ID,
-            entry_point="viscobal_env.residual:VisoElasticBalanceResidualEnv",
-            max_episode_steps=MAX_EPISODE_STEPS,
-        )
+    for env_id in (RESIDUAL_ENV_ID, RESIDUAL_ENV_ALIAS):
+        if env_id not in registry:
+            register(
+                id=env_id,
+                # a string entry point: the env package never imports the agents layer
+                entry_point="agents.residual:VisoElasticBalanceResidualEnv",
+                max_episode_steps=MAX_EPISODE_STEPS,
+            )
 
 
 _register()
@@ -36,6 +39,7 @@ _register()
 __all__ = [
     "ENV_ALIAS",
     "ENV_ID",
+    "RESIDUAL_ENV_ALIAS",
     "RESIDUAL_ENV_ID",
     "BipedModel",
     "BipedParams",

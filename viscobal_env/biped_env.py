@@ -11,10 +11,12 @@ import numpy as np
 from gymnasium import spaces
 
 from viscobal_env import kernels as k
+from viscobal_env import validation
 from viscobal_env.config import COULOMB_PRESETS, SimConfig
 from viscobal_env.episode import FallCriteria
+from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel
-from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ, scenario
+from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ, SCENARIOS
 from viscobal_env.sensors import NoiseParams, SensorModel
 from viscobal_env.sim import Simulator, study_initial_state
 
@@ -53,15 +55,106 @@ OPTION_KEYS = (
 )  # fmt: skip
 _STUDY_COM_SPEED = 0.10896  # [m/s] lateral CoM speed of the study's initial state
 
+#: Bounds of every randomised factor, (low, high, unit): the constructor's ranges and the
+#: ``reset`` options of the same factor are checked against the same bounds.
+FACTOR_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "stiffness": (1e-4, 100.0, "[-] (alpha, K = alpha 2e5 N/m)"),
+    "damping_ratio": (0.0, 10.0, "[-] (zeta, B = 2 zeta sqrt(K))"),
+    "friction": (0.0, 10.0, "[-] (Coulomb coefficient mu)"),
+    "noise_scale": (0.0, 100.0, "[-] (multiplier of the published sensor noise)"),
+    "init_com_speed": (0.0, 2.0, "[m/s]"),
+    "push_time": (0.0, 1e3, "[s]"),
+    "push_duration": (0.0, 10.0, "[s]"),
+    "push_force": (0.0, 1e4, "[N] (magnitude; the sign is drawn or given)"),
+}
+#: Bounds of each reward weight (a finite weight keeps the reward finite on the bounded state).
+REWARD_WEIGHT_BOUNDS = (0.0, 1e12)
+#: The factors a scenario fixes (``scenario=`` or ``options={"scenario": ...}``).
+SCENARIO_FACTORS = ("stiffness", "noise", "torque_filter", "coulomb")
+GIVE_UP_REASON = "policy-failed: the policy returned an all-NaN action (its signal that it cannot act)"
 
-def _check_range(name: str, value, low: float, high: float, unit: str, log: bool = False) -> tuple[float, float]:
-    try:
-        a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a (min, max) pair {unit}, got {value!r}") from None
-    if not (math.isfinite(a) and math.isfinite(b)) or a > b or a < low or b > high or (log and a <= 0):
-        raise ValueError(f"{name} must satisfy {low} <= min <= max <= {high} {unit}, got {value!r}")
-    return a, b
+
+def _factor_range(name: str, value, *, positive: bool = False) -> tuple[float, float]:
+    low, high, unit = FACTOR_BOUNDS[name]
+    return validation.real_range(f"{name}_range", value, unit, low, high, positive=positive)
+
+
+def _factor(name: str, value, *, positive: bool = False) -> float:
+    low, high, unit = FACTOR_BOUNDS[name]
+    v = validation.real(f"option {name}", value, unit, low, high)
+    if positive and v <= 0.0:
+        raise ConfigError(f"option {name} must be a finite number in ({low:g}, {high:g}] {unit}, got {value!r}")
+    return v
+
+
+def check_push(value) -> dict[str, float] | None:
+    """A push option: None, or {"time" [s], "duration" [s], "force" [N, signed]} within ``FACTOR_BOUNDS``."""
+    if value is None:
+        return None
+    keys = ("time", "duration", "force")
+    if not isinstance(value, Mapping) or set(value) != set(keys):
+        raise ConfigError(
+            f"option push must be None or a dict with keys time [s], duration [s], force [N], got {value!r}"
+        )
+    push = {}
+    for key in keys:
+        low, high, unit = FACTOR_BOUNDS[f"push_{key}"]
+        push[key] = validation.real(f"option push[{key!r}]", value[key], unit, -high if key == "force" else low, high)
+    return push
+
+
+def check_options(options) -> dict[str, Any]:
+    """Validate ``reset(options=...)``: known keys, typed and bounded like the constructor's ranges.
+
+    Returns the options with numbers as floats, flags as bools and the scenario as its record.
+
+    Raises:
+        ConfigError: ``options`` is not a dict, a key is unknown, or a value has the wrong type or
+            lies outside ``FACTOR_BOUNDS`` (the message names the option, the range and the unit).
+    """
+    opts = validation.mapping("reset options", options, OPTION_KEYS)
+    out: dict[str, Any] = {}
+    for key, value in opts.items():
+        if key == "scenario":
+            out[key] = SCENARIOS[validation.choice("option scenario", value, SCENARIOS)]
+        elif key in ("noise", "torque_filter"):
+            out[key] = validation.flag(f"option {key}", value)
+        elif key == "coulomb":
+            out[key] = validation.choice("option coulomb", value, COULOMB_PRESETS)
+        elif key == "init_direction":
+            if not validation.is_real(value) or value not in (-1, 1):
+                raise ConfigError(f"option init_direction must be +1 or -1, got {value!r}")
+            out[key] = int(value)
+        elif key == "push":
+            out[key] = check_push(value)
+        else:
+            out[key] = _factor(key, value, positive=key == "stiffness")
+    return out
+
+
+def as_action(action, size: int = 4) -> np.ndarray:
+    """``action`` as a C-contiguous float64 vector of ``size`` real numbers (NaN/inf are checked later).
+
+    Raises:
+        TypeError: the entries are not real numbers (bool, complex, strings, objects, None).
+        ValueError: the shape is not ``(size,)``.
+    """
+    if type(action) is np.ndarray and action.dtype == np.float64 and action.flags.c_contiguous:
+        arr = action
+    else:
+        try:
+            arr = np.asarray(action)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be {size} joint torques in [-1, 1], got {action!r} ({exc})") from None
+        if arr.dtype.kind not in "fiu":
+            raise TypeError(
+                f"action must hold real numbers (a float array of {size} joint torques in [-1, 1]), "
+                f"got dtype {arr.dtype} ({action!r})"
+            )
+        arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if arr.shape != (size,):
+        raise ValueError(f"action must have shape ({size},) (joint torques in [-1, 1]), got shape {arr.shape}")
+    return arr
 
 
 class VisoElasticBalanceEnv(gym.Env):
@@ -75,8 +168,13 @@ class VisoElasticBalanceEnv(gym.Env):
     initial position with a smooth (low-snap) motion, the paper's two objectives.
 
     ## Action Space
-    ``Box(-1, 1, (4,), float32)``; torque = action * limit. Out-of-range actions are clipped
-    to [-1, 1] (``info["action_clipped"]``); NaN or wrongly shaped actions raise.
+    ``Box(-1, 1, (4,), float32)``; torque = action * limit. Any real dtype is accepted (it is
+    converted to float64); out-of-range actions are clipped to [-1, 1] and flagged
+    (``info["action_clipped"]``). A wrongly shaped action or one of non-real entries (bool,
+    complex, strings, None) raises ``ValueError``/``TypeError``, as does an action with some
+    NaN or infinite entries. An all-NaN action is the policy's give-up signal: the episode
+    terminates there without stepping (reward 0, ``info["termination_reason"]`` starts with
+    "policy-failed"); the controller policies send it when their QP fails.
 
     | index | joint | torque at +-1 |
     |---|---|---|
@@ -131,13 +229,22 @@ class VisoElasticBalanceEnv(gym.Env):
     ``coulomb`` ("off", "published", "intended"), ``init_com_speed_range`` (m/s, (0.109,
     0.109)), ``random_direction`` (random push sign, False), ``push_probability`` (0),
     ``push_time_range`` (s, (0.5, 3)), ``push_duration_range`` (s, (0.05, 0.2)),
-    ``push_force_range`` (N, (50, 200), random sign), ``reward_weights``, ``render_mode``,
-    ``frame_skip`` (control steps per rendered frame, 20).
+    ``push_force_range`` (N, (50, 200), random sign), ``reward_weights`` (dict, each weight in
+    [0, 1e12]), ``render_mode``, ``frame_skip`` (control steps per rendered frame, 20), and
+    ``scenario`` (a name of ``viscobal_env.scenarios.SCENARIOS``: every episode runs that
+    condition of the paper -- its stiffness, noise, torque filter and Coulomb friction -- so
+    that ``evaluate_policy``, vector envs and rl-zoo3, which reset without options, evaluate
+    it; it cannot be combined with ``stiffness_range``, ``noise_probability``,
+    ``torque_filter`` or ``coulomb``). Every range is a (min, max) pair within the bounds of
+    ``FACTOR_BOUNDS``, the same bounds as the ``reset`` option of that factor; flags must be
+    bools and numbers real (NumPy scalars included); anything else raises ``ValueError`` naming
+    the argument, its range and unit, and the value given.
     ``reset(options=...)`` fixes any factor: ``scenario`` (a name of
     ``viscobal_env.scenarios.SCENARIOS``, e.g. "soft-noisy"), ``stiffness``,
     ``damping_ratio``, ``friction``, ``noise`` (bool), ``noise_scale``, ``torque_filter``
     (bool), ``coulomb``, ``init_com_speed``, ``init_direction`` (+1 or -1), ``push`` (None or
-    {"time", "duration", "force"}).
+    {"time", "duration", "force"}, the force signed). A rejected ``reset`` leaves no episode:
+    ``step`` then raises until a ``reset`` succeeds.
 
     ## Rendering
     ``rgb_array`` returns a 480 x 480 frame (robot, spring compression, contact-force arrows,
@@ -147,7 +254,9 @@ class VisoElasticBalanceEnv(gym.Env):
     pass ``fps=1000`` to it for real-time playback.
 
     ## Version History
-    - v0: first release.
+    - v0: first release. Later within v0: the ``scenario`` argument; reset options bounded like
+      the constructor's ranges; the all-NaN give-up action; a noisy observation outside the
+      envelope terminates the episode (it used to be returned).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -171,29 +280,41 @@ class VisoElasticBalanceEnv(gym.Env):
         reward_weights: Mapping[str, float] | None = None,
         render_mode: str | None = None,
         frame_skip: int = 20,
+        scenario: str | None = None,
     ) -> None:
-        self.stiffness_range = _check_range("stiffness_range", stiffness_range, 1e-4, 100.0, "[-] (alpha)", log=True)
-        self.damping_ratio_range = _check_range("damping_ratio_range", damping_ratio_range, 0.0, 10.0, "[-]")
-        self.friction_range = _check_range("friction_range", friction_range, 0.0, 10.0, "[-]")
-        self.noise_scale_range = _check_range("noise_scale_range", noise_scale_range, 0.0, 100.0, "[-]")
-        self.init_com_speed_range = _check_range("init_com_speed_range", init_com_speed_range, 0.0, 2.0, "[m/s]")
-        self.push_time_range = _check_range("push_time_range", push_time_range, 0.0, 1e3, "[s]")
-        self.push_duration_range = _check_range("push_duration_range", push_duration_range, 0.0, 10.0, "[s]")
-        self.push_force_range = _check_range("push_force_range", push_force_range, 0.0, 1e4, "[N]")
-        for name, p in (("noise_probability", noise_probability), ("push_probability", push_probability)):
-            if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
-                raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
-        if coulomb not in COULOMB_PRESETS:
-            raise ValueError(f"coulomb must be one of {sorted(COULOMB_PRESETS)}, got {coulomb!r}")
-        if not isinstance(frame_skip, int) or isinstance(frame_skip, bool) or frame_skip < 1:
-            raise ValueError(f"frame_skip must be an integer >= 1 (control steps per frame), got {frame_skip!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.stiffness_range = _factor_range("stiffness", stiffness_range, positive=True)
+        self.damping_ratio_range = _factor_range("damping_ratio", damping_ratio_range)
+        self.friction_range = _factor_range("friction", friction_range)
+        self.noise_scale_range = _factor_range("noise_scale", noise_scale_range)
+        self.init_com_speed_range = _factor_range("init_com_speed", init_com_speed_range)
+        self.push_time_range = _factor_range("push_time", push_time_range)
+        self.push_duration_range = _factor_range("push_duration", push_duration_range)
+        self.push_force_range = _factor_range("push_force", push_force_range)
+        noise_probability = validation.probability("noise_probability", noise_probability)
+        push_probability = validation.probability("push_probability", push_probability)
+        torque_filter = validation.flag("torque_filter", torque_filter)
+        random_direction = validation.flag("random_direction", random_direction)
+        coulomb = validation.choice("coulomb", coulomb, COULOMB_PRESETS)
+        frame_skip = validation.integer("frame_skip (control steps per rendered frame)", frame_skip, 1)
+        if render_mode is not None:
+            validation.choice("render_mode", render_mode, self.metadata["render_modes"])
+        self.scenario = None if scenario is None else validation.choice("scenario", scenario, SCENARIOS)
+        if self.scenario is not None:
+            given = {
+                "stiffness_range": self.stiffness_range != (0.01, 1.0),
+                "noise_probability": noise_probability != 0.0,
+                "torque_filter": torque_filter,
+                "coulomb": coulomb != "off",
+            }
+            clash = [name for name, differs in given.items() if differs]
+            if clash:
+                raise ConfigError(
+                    f"scenario={scenario!r} fixes {', '.join(SCENARIO_FACTORS)}; do not also pass {clash}"
+                )
+        low, high = REWARD_WEIGHT_BOUNDS
         weights = dict(DEFAULT_REWARD_WEIGHTS)
-        for key, value in (reward_weights or {}).items():
-            if key not in DEFAULT_REWARD_WEIGHTS:
-                raise ValueError(f"unknown reward weight {key!r}; valid keys are {sorted(DEFAULT_REWARD_WEIGHTS)}")
-            weights[key] = float(value)
+        for key, value in validation.mapping("reward_weights", reward_weights, DEFAULT_REWARD_WEIGHTS).items():
+            weights[key] = validation.real(f"reward_weights[{key!r}]", value, "[per step]", low, high)
         self.reward_weights = weights
         self.noise_probability = float(noise_probability)
         self.push_probability = float(push_probability)
@@ -221,11 +342,16 @@ class VisoElasticBalanceEnv(gym.Env):
         self._terms = np.zeros(k.ENV_OUT_SIZE)
 
     # ---- episode --------------------------------------------------------------------------------
-    def _draw_factors(self, options: Mapping[str, Any]) -> dict[str, Any]:
+    def _draw_factors(self, options: dict[str, Any]) -> dict[str, Any]:
+        """This episode's factors: drawn from the constructor's ranges, then fixed by options.
+
+        The scenario (``options["scenario"]``, else the constructor's) fixes its factors, then
+        the other options fix theirs.
+
+        ``options`` is already checked (``check_options``); the draws happen in a fixed order
+        whatever the options, so a seed gives the same draws with and without them.
+        """
         rng = self.np_random
-        unknown = sorted(set(options) - set(OPTION_KEYS))
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; valid options are {list(OPTION_KEYS)}")
         f: dict[str, Any] = {}
         lo, hi = np.log(self.stiffness_range)
         f["stiffness"] = float(np.exp(rng.uniform(lo, hi)))
@@ -245,52 +371,14 @@ class VisoElasticBalanceEnv(gym.Env):
                 "force": float(rng.uniform(*self.push_force_range) * rng.choice([-1.0, 1.0])),
             }
         f["push"] = push
-        if "scenario" in options:
-            sc = scenario(options["scenario"])
+        sc = options.get("scenario", SCENARIOS[self.scenario] if self.scenario is not None else None)
+        if sc is not None:
             f.update(
                 stiffness=sc.alpha, noise=sc.noisy, torque_filter=sc.noisy, coulomb="published" if sc.coulomb else "off"
             )
             f["scenario"] = sc.name
-        for key in OPTION_KEYS:
-            if key in options and key != "scenario":
-                f[key] = options[key]
-        self._validate_factors(f)
+        f.update((key, value) for key, value in options.items() if key != "scenario")
         return f
-
-    @staticmethod
-    def _validate_factors(f: dict[str, Any]) -> None:
-        def positive(name, unit):
-            v = f[name]
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"option {name} must be a finite number > 0 {unit}, got {v!r}")
-
-        positive("stiffness", "[-] (alpha, K = alpha 2e5 N/m)")
-        for name, unit in (
-            ("damping_ratio", "[-]"),
-            ("friction", "[-]"),
-            ("noise_scale", "[-]"),
-            ("init_com_speed", "[m/s]"),
-        ):
-            v = f[name]
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"option {name} must be a finite number >= 0 {unit}, got {v!r}")
-        for name in ("noise", "torque_filter"):
-            if not isinstance(f[name], (bool, np.bool_)):
-                raise ValueError(f"option {name} must be a bool, got {f[name]!r}")
-        if f["coulomb"] not in COULOMB_PRESETS:
-            raise ValueError(f"option coulomb must be one of {sorted(COULOMB_PRESETS)}, got {f['coulomb']!r}")
-        if f["init_direction"] not in (-1, 1):
-            raise ValueError(f"option init_direction must be +1 or -1, got {f['init_direction']!r}")
-        push = f["push"]
-        if push is not None:
-            if not isinstance(push, Mapping) or set(push) != {"time", "duration", "force"}:
-                raise ValueError(
-                    f"option push must be None or a dict with keys time [s], duration [s], force [N], got {push!r}"
-                )
-            if not all(isinstance(push[k2], (int, float)) and math.isfinite(push[k2]) for k2 in push):
-                raise ValueError(f"option push values must be finite numbers, got {push!r}")
-            if push["time"] < 0 or push["duration"] < 0:
-                raise ValueError(f"option push time and duration must be >= 0 [s], got {push!r}")
 
     def _simulator(self, f: dict[str, Any]) -> Simulator:
         key = (f["stiffness"], f["damping_ratio"], f["friction"], f["torque_filter"], f["coulomb"])
@@ -309,7 +397,8 @@ class VisoElasticBalanceEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
         """Start an episode; ``options`` may fix any randomised factor (class docstring)."""
         super().reset(seed=seed)
-        f = self._draw_factors(options or {})
+        self._ended = True  # until this reset succeeds: a rejected reset leaves no episode to step
+        f = self._draw_factors(check_options(options))
         self.factors = f
         sim = self._simulator(f)
         q0, v0 = study_initial_state(self.model, sim.config)
@@ -334,6 +423,7 @@ class VisoElasticBalanceEnv(gym.Env):
         self._last_snap_sq = 0.0
         self._ended = False
         obs = self._get_obs()
+        self._last_obs = obs
         info = self._get_reset_info()
         if self.render_mode == "human":
             self.render()
@@ -343,10 +433,7 @@ class VisoElasticBalanceEnv(gym.Env):
         """Apply ``action`` (4 joint torques in [-1, 1]) for one 1 ms control step."""
         if self._sim is None or self._ended:
             raise RuntimeError("call reset() before step() (and after an episode ended)")
-        if type(action) is not np.ndarray:
-            action = np.asarray(action)
-        if action.shape != (4,):
-            raise ValueError(f"action must have shape (4,) (joint torques in [-1, 1]), got shape {action.shape}")
+        action = as_action(action)
         sim = self._sim
         sim.check_steppable()
         push = self.factors["push"]
@@ -360,10 +447,16 @@ class VisoElasticBalanceEnv(gym.Env):
             OBS_BOUNDS64, terms,
         )  # fmt: skip
         if status < 0:
-            raise ValueError(f"action must be finite, got {action.tolist()}")
+            if np.isnan(action).all():
+                return self._give_up()
+            raise ValueError(
+                f"action must be finite (4 joint torques in [-1, 1]; all-NaN is the give-up signal), "
+                f"got {action.tolist()}"
+            )
         ok = sim.finish_step(status)
         self._steps += 1
         obs = self._obs64.astype(np.float32) if self._sensors is None else self._get_obs()
+        self._last_obs = obs
         state_sq, snap_sq = terms[k.E_STATE_SQ], terms[k.E_SNAP_SQ]
         self._state_sq_sum += state_sq
         self._snap_sq_sum += self._last_snap_sq
@@ -374,6 +467,8 @@ class VisoElasticBalanceEnv(gym.Env):
         fall = self.fall
         normal = ok and terms[k.E_TILT] <= fall.max_base_tilt and terms[k.E_COM_Z] >= fall.min_com_height
         why = "" if normal and terms[k.E_IN_BOUNDS] == 1.0 else self._termination_reason(ok, terms)
+        if not why and self._sensors is not None and not self.observation_space.contains(obs):
+            why = "the measured (noisy) observation left its envelope (observation_space bounds)"
         terminated = bool(why)
         n = self._steps
         info = self._state_info(terms)
@@ -394,6 +489,30 @@ class VisoElasticBalanceEnv(gym.Env):
         if self.render_mode == "human" and self._steps % self.frame_skip == 0:
             self.render()
         return obs, reward, terminated, False, info
+
+    def _give_up(self):
+        """End the episode on the policy's give-up signal (an all-NaN action).
+
+        The state does not advance: the observation is the last one, the reward 0 (no alive
+        bonus) and ``info["termination_reason"]`` is ``GIVE_UP_REASON``. A controller policy sends
+        this signal when its controller fails (``agents.controller_policy.ControllerPolicy``).
+        """
+        self._ended = True
+        n = self._steps
+        info = self._state_info(self._terms)
+        info.update(
+            reward_alive=0.0,
+            reward_state=0.0,
+            reward_snap=0.0,
+            action_clipped=False,
+            diverged=False,
+            fell=False,
+            termination_reason=GIVE_UP_REASON,
+            episode_state_cost=math.sqrt(self._state_sq_sum / n) if n else 0.0,
+            episode_snap_cost=math.sqrt(self._snap_sq_sum / n) if n else 0.0,
+            episode_steps=n,
+        )
+        return self._last_obs.copy(), 0.0, True, False, info
 
     def _termination_reason(self, ok: bool, terms: np.ndarray) -> str:
         if not ok:

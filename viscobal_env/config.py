@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from viscobal_env._validate import check_finite, check_nonnegative, check_positive
 from viscobal_env.errors import ConfigError
+from viscobal_env.validation import check_finite, check_nonnegative, check_positive
 
 #: Stiffness multipliers alpha of the paper's three grounds: K = alpha * 2e5 N/m.
 STIFFNESS_PRESETS: dict[str, float] = {"soft": 0.01, "medium": 0.1, "stiff": 1.0}

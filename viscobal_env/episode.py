@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from viscobal_env import kernels as k
-from viscobal_env._validate import check_positive
 from viscobal_env.errors import ControllerFailure
 from viscobal_env.sensors import SensorModel, exact_measurement
 from viscobal_env.sim import Simulator
+from viscobal_env.validation import check_positive
 
 #: Logged signals: name -> (columns, unit). Columns are (y, z) for CoM signals and
 #: (L y, L z, R y, R z) for forces; see ``viscobal_env.robot`` for q and v.

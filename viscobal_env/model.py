@@ -18,8 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 from viscobal_env import kernels as k
-from viscobal_env._validate import as_vector
 from viscobal_env.robot import NQ, NU, NV, BipedParams
+from viscobal_env.validation import as_vector
 
 
 class ModelTerms:

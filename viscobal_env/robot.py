@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from viscobal_env._validate import check_finite, check_nonnegative, check_positive
+from viscobal_env.validation import check_finite, check_nonnegative, check_positive
 
 #: Total mass of the published model, pinocchio ``data.mass[0]`` [kg] (docs/model.md §1.3).
 PUBLISHED_TOTAL_MASS = 47.21657633

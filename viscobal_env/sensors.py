@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from viscobal_env._validate import check_nonnegative, check_positive
 from viscobal_env.model import BipedModel, ModelTerms
+from viscobal_env.validation import check_nonnegative, check_positive
 
 
 @dataclass(frozen=True)

@@ -22,11 +22,11 @@ import math
 import numpy as np
 
 from viscobal_env import kernels as k
-from viscobal_env._validate import as_vector
 from viscobal_env.config import INTEGRATORS, SimConfig
 from viscobal_env.errors import DimensionError, SimulationDiverged
 from viscobal_env.model import BipedModel, ModelTerms
 from viscobal_env.robot import NQ, NV, STUDY_Q0, STUDY_V0, reference_configuration
+from viscobal_env.validation import as_vector
 
 _STATUS_TEXT = {
     k.STATUS_NONFINITE_STATE: "the state became non-finite",

@@ -1,7 +1,7 @@
 """``VisoElasticBalanceResidual-v0``: learn a residual torque on top of a model-based controller.
 
 ``ResidualControllerWrapper`` runs a base controller (default TSID-Adm, gain set 2) through
-``agents.controller_policy.ControllerPolicy`` on every observation and applies
+``ControllerPolicy`` on every observation and applies
 
     action_env = clip(a_base + scale * a_residual, -1, 1)
 
@@ -9,6 +9,10 @@ where a_base = tau_base / limit and a_residual in [-1, 1] is the agent's action;
 torque is therefore at most ``scale`` times the torque limits (default 0.05: 15 N m at the
 hips, 75 N at the knees). ``info["base_controller"]`` at reset records the base configuration
 (JSON-serialisable) and each step's ``info["base_action"]`` the base action.
+
+If the base controller fails (its QP has no solution), the episode terminates at that step
+without stepping the robot: ``info["termination_reason"]`` = "controller-failed: ..." names the
+failure, the reward is 0. Nothing is raised, so a training run survives it.
 """
 
 from __future__ import annotations
@@ -17,6 +21,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
+from agents.controller_policy import ControllerPolicy
+from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
+from viscobal_env.errors import ConfigError
+from viscobal_env.validation import is_real, mapping
 
 DEFAULT_BASE = {"controller": "tsid-adm", "gain_index": 2, "estimator": "kinematic", "alpha": None}
 
@@ -33,14 +42,11 @@ class ResidualControllerWrapper(gym.Wrapper):
 
     def __init__(self, env: gym.Env, base_controller: dict[str, Any] | None = None, residual_scale: float = 0.05):
         super().__init__(env)
-        from agents.controller_policy import ControllerPolicy
-
-        config = {**DEFAULT_BASE, **(base_controller or {})}
-        unknown = sorted(set(config) - set(DEFAULT_BASE))
-        if unknown:
-            raise ValueError(f"unknown base_controller keys {unknown}; valid keys are {sorted(DEFAULT_BASE)}")
-        if not (isinstance(residual_scale, (int, float)) and 0.0 < residual_scale <= 1.0):
-            raise ValueError(f"residual_scale must be in (0, 1] (share of the torque limits), got {residual_scale!r}")
+        config = {**DEFAULT_BASE, **mapping("base_controller", base_controller, DEFAULT_BASE)}
+        if not is_real(residual_scale) or not 0.0 < residual_scale <= 1.0:
+            raise ConfigError(
+                f"residual_scale must be a finite number in (0, 1] (share of the torque limits), got {residual_scale!r}"
+            )
         self.base = ControllerPolicy(
             config["controller"], config["gain_index"], estimator=config["estimator"], alpha=config["alpha"]
         )
@@ -58,17 +64,19 @@ class ResidualControllerWrapper(gym.Wrapper):
 
     def step(self, action):
         """Step with clip(base action + scale * residual action, -1, 1)."""
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (4,):
-            raise ValueError(f"action must have shape (4,) (residual in [-1, 1]), got shape {action.shape}")
+        action = as_action(action)
         if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action.tolist()}")
+            raise ValueError(f"action must be finite (4 residual torques in [-1, 1]), got {action.tolist()}")
         base, _ = self.base.predict(self._obs, episode_start=np.array([self._first]))
         self._first = False
-        total = np.clip(base + self.residual_scale * np.clip(action, -1.0, 1.0), -1.0, 1.0).astype(np.float32)
+        # a failed base controller returns all-NaN, which the env takes as its give-up signal
+        total = np.clip(base + self.residual_scale * np.clip(action, -1.0, 1.0), -1.0, 1.0)
         obs, reward, terminated, truncated, info = self.env.step(total)
         self._obs = obs
         info = {**info, "base_action": base, "residual_clipped": bool(np.any(np.abs(action) > 1.0))}
+        failure = self.base.failures[0]
+        if failure is not None:
+            info["termination_reason"] = f"controller-failed: base controller {failure}"
         return obs, reward, terminated, truncated, info
 
 
@@ -83,8 +91,6 @@ class VisoElasticBalanceResidualEnv(gym.Env):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
     def __init__(self, base_controller: dict[str, Any] | None = None, residual_scale: float = 0.05, **env_kwargs):
-        from viscobal_env.biped_env import VisoElasticBalanceEnv
-
         self.inner = ResidualControllerWrapper(VisoElasticBalanceEnv(**env_kwargs), base_controller, residual_scale)
         base = self.inner.env
         self.action_space = base.action_space
