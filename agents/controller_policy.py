@@ -147,12 +147,14 @@ class ControllerPolicy:
 
     def _act(self, i: int, obs: np.ndarray, start: bool) -> np.ndarray:
         """Sub-env i's action, or all-NaN (the give-up signal) once its controller failed."""
+        t = 0.0
         try:
             if start or self._controllers[i] is None:
                 self._start(i, obs)
             elif self.failures[i] is not None:
                 return _GIVE_UP
+            t = self._steps[i] * CONTROL_PERIOD
             return np.clip(self.torques(i, obs) * _INV_LIMITS, -1.0, 1.0)
         except ControllerFailure as exc:
-            self.failures[i] = f"{self.controller} failed at t = {self._steps[i] * CONTROL_PERIOD:.3f} s: {exc}"
+            self.failures[i] = f"{self.controller} failed at t = {t:.3f} s: {exc}"
             return _GIVE_UP

@@ -37,10 +37,10 @@ _STIFFNESS_AWARE = (TsidAdm, TsidFlexK)
 
 def check_controller_name(name: str) -> None:
     """Raise ``ConfigError`` listing the registered names (and the closest one) if unknown."""
-    if name not in CONTROLLERS:
-        close = difflib.get_close_matches(name, list(CONTROLLERS), n=1)
+    if not isinstance(name, str) or name not in CONTROLLERS:
+        close = difflib.get_close_matches(name, list(CONTROLLERS), n=1) if isinstance(name, str) else []
         hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ConfigError(f"unknown controller {name!r}{hint}; valid names are {sorted(CONTROLLERS)}")
+        raise ConfigError(f"controller must be one of {sorted(CONTROLLERS)}, got {name!r}{hint}")
 
 
 @lru_cache(maxsize=1)

@@ -30,7 +30,7 @@ def closed_loop(name, gain_index, alpha, duration=6.0, **options):
 def test_registry_names_and_errors():
     assert set(CONTROLLERS) == {"tsid-rigid", "adm-ctrl", "tsid-adm", "tsid-flex-k"}
     with pytest.raises(
-        ConfigError, match=r"unknown controller 'tsid_rigid' \(did you mean 'tsid-rigid'\?\); valid names are"
+        ConfigError, match=r"controller must be one of \[.*\], got 'tsid_rigid' \(did you mean 'tsid-rigid'\?\)"
     ):
         make_controller("tsid_rigid")
     with pytest.raises(ConfigError, match=r"gain_index for 'adm-ctrl' must be an integer in \[0, 0\], got 3"):

@@ -15,7 +15,8 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 import viscobal_env
 from agents.controller_policy import ControllerPolicy
 from eval.grid import RunSpec, execute
-from viscobal_env.biped_env import OBSERVATION_STRUCTURE, VisoElasticBalanceEnv
+from viscobal_env.biped_env import GIVE_UP_REASON, OBSERVATION_STRUCTURE, VisoElasticBalanceEnv
+from viscobal_env.errors import SolverError
 
 IDS = ["VisoElasticBalance-v0", "VisoElasticBalanceResidual-v0"]
 RANDOMISED = dict(
@@ -198,7 +199,7 @@ def test_residual_env_adds_the_scaled_residual_and_records_its_base():
     assert np.all(np.abs(base) <= 1.0)
     with pytest.raises(ValueError, match=r"residual_scale must be a finite number in \(0, 1\]"):
         gym.make("VisoElasticBalanceResidual-v0", residual_scale=2.0)
-    with pytest.raises(ValueError, match=r"unknown base_controller key\(s\) \[.gains.\]"):
+    with pytest.raises(ValueError, match=r"base_controller keys must be among .*, got unknown key\(s\) \[.gains.\]"):
         gym.make("VisoElasticBalanceResidual-v0", base_controller={"gains": 1})
 
 
@@ -224,7 +225,7 @@ def test_bad_arguments_raise_clear_errors():
     with pytest.raises(ValueError, match="coulomb must be one of"):
         VisoElasticBalanceEnv(coulomb="swapped")
     env = VisoElasticBalanceEnv()
-    with pytest.raises(ValueError, match=r"unknown reset options key\(s\) \['stifness'\]"):
+    with pytest.raises(ValueError, match=r"reset options keys must be among .*, got unknown key\(s\) \[.stifness.\]"):
         env.reset(seed=0, options={"stifness": 0.1})
     with pytest.raises(ValueError, match="option scenario must be one of"):
         env.reset(seed=0, options={"scenario": "squishy"})
@@ -258,3 +259,76 @@ def test_record_video_writes_a_file(tmp_path):
             break
     env.close()
     assert list((tmp_path / "videos").glob("*.mp4"))
+
+
+# The reproducer of a QP failure of TSID-Flex-K (gain set 2) under a hard push on stiff ground: it
+# escaped env.step as SolverError at step 62. Whatever the QP layer does with it, the episode must
+# end cleanly, with a reason if it terminates.
+_FAILING_RESET = {"stiffness": 1.0, "push": {"time": 0.05, "duration": 0.2, "force": -1000.0}}
+_FAILING_BASE = {"controller": "tsid-flex-k", "gain_index": 2}
+
+
+def _run_to_end(env, act):
+    obs, _ = env.reset(seed=0, options=_FAILING_RESET)
+    for _ in range(6000):
+        obs, reward, terminated, truncated, info = env.step(act(obs))
+        assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+        if terminated or truncated:
+            return terminated, reward, info
+    raise AssertionError("the episode did not end")
+
+
+def test_the_residual_reproducer_ends_cleanly():
+    env = gym.make("VisoElasticBalanceResidual-v0", base_controller=_FAILING_BASE)
+    terminated, _, info = _run_to_end(env, lambda obs: np.zeros(4))
+    assert not terminated or info["termination_reason"]
+
+
+def _fail_after(policy: ControllerPolicy, steps: int, monkeypatch) -> None:
+    """Make every controller the policy builds raise SolverError from its ``steps``-th compute."""
+    start = policy._start
+
+    def patched_start(i, obs):
+        start(i, obs)
+        ctrl, calls = policy._controllers[i], [0]
+        compute = ctrl.compute
+
+        def failing_compute(meas):
+            calls[0] += 1
+            if calls[0] >= steps:
+                raise SolverError("primal infeasible", 12, "injected")
+            return compute(meas)
+
+        monkeypatch.setattr(ctrl, "compute", failing_compute)
+
+    monkeypatch.setattr(policy, "_start", patched_start)
+
+
+def test_base_controller_failure_ends_the_residual_episode_with_a_reason(monkeypatch):
+    env = gym.make("VisoElasticBalanceResidual-v0", base_controller=_FAILING_BASE)
+    _fail_after(env.unwrapped.inner.base, 30, monkeypatch)
+    terminated, reward, info = _run_to_end(env, lambda obs: np.zeros(4))
+    assert terminated and reward == 0.0 and info["episode_steps"] == 29
+    assert info["termination_reason"] == (
+        "controller-failed: base controller tsid-flex-k failed at t = 0.029 s: "
+        "QP solve failed with status 'primal infeasible' after 12 iterations: injected"
+    )
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(np.zeros(4))
+
+
+def test_controller_policy_failure_ends_the_episode_through_evaluate_policy(monkeypatch):
+    policy = ControllerPolicy("tsid-flex-k", gain_index=2)
+    _fail_after(policy, 30, monkeypatch)
+    reasons = []
+
+    def record(local_vars, _globals):
+        if local_vars["dones"][0]:
+            reasons.append(local_vars["infos"][0]["termination_reason"])
+
+    env = Monitor(gym.make("VisoElasticBalance-v0", scenario="stiff"))
+    rewards, lengths = evaluate_policy(policy, env, n_eval_episodes=2, return_episode_rewards=True, callback=record)
+    assert lengths == [30, 30] and all(np.isfinite(rewards))  # 29 steps, then the give-up step
+    assert reasons == [GIVE_UP_REASON, GIVE_UP_REASON]
+    assert policy.failures[0].startswith("tsid-flex-k failed at t = 0.029 s: QP solve failed")
+    assert np.isnan(policy.predict(np.zeros(23, np.float32))[0]).all()  # stays failed until the next start

@@ -107,5 +107,5 @@ def mapping(name: str, value, keys) -> dict:
         raise ConfigError(f"{name} must be a dict (or None) with keys among {sorted(keys)}, got {value!r}")
     unknown = [key for key in value if not isinstance(key, str) or key not in keys]
     if unknown:
-        raise ConfigError(f"unknown {name} key(s) {unknown!r}; valid keys are {sorted(keys)}")
+        raise ConfigError(f"{name} keys must be among {sorted(keys)}, got unknown key(s) {unknown!r}")
     return dict(value)
