@@ -90,3 +90,44 @@ def test_simulate_with_a_model_based_controller(tmp_path, capsys):
     assert "tsid-rigid on alpha = 0.1" in out and "completed" in out and "state cost" in out
     assert main(["simulate", "--controller", "adm-ctrl", "--gains", "1", "--duration", "0.1"]) == 2
     assert "gain_index for 'adm-ctrl' must be an integer in [0, 0]" in capsys.readouterr().err
+
+
+def test_simulate_accepts_every_registered_controller_name():
+    from controllers.registry import CONTROLLERS
+    from viscobal_env.cli import CONTROLLER_CHOICES
+
+    assert set(CONTROLLER_CHOICES) == {"joint-pd", *CONTROLLERS}
+
+
+def test_bad_command_lines_fail_before_running(tmp_path, capsys):
+    cases = [
+        (
+            ["simulate", "--out", "/proc/forbidden"],
+            "--out must be a directory viscobal can write, got '/proc/forbidden'",
+        ),
+        (["simulate", "--duration", "1e9"], "--duration must be in (0, 600] s, got 1e+09"),
+        (["simulate", "--gains", "99"], "--gains needs a model-based controller"),
+        (["simulate", "--estimator", "ekf"], "--estimator needs a model-based controller"),
+        (["simulate", "--controller", "adm-ctrl", "--paper-form"], "--paper-form needs --controller in ['tsid-rigid']"),
+        (["tune", "--out", "/proc/forbidden/gains.json"], "--out must be a directory viscobal can write"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (argv, err)
+
+
+def test_tune_never_writes_the_package_by_default(tmp_path, monkeypatch):
+    from controllers.registry import GAIN_FILE
+
+    before = GAIN_FILE.stat().st_mtime_ns
+    monkeypatch.chdir(tmp_path)
+    assert main(["tune"]) == 0
+    assert (tmp_path / "gains.json").exists() and GAIN_FILE.stat().st_mtime_ns == before
+
+
+def test_output_piped_into_head_ends_quietly():
+    cmd = f"{sys.executable} -m viscobal_env.cli bench sim --json --runs 2 | head -1"
+    res = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300)
+    assert json.loads(res.stdout)["name"] == "sim_control_step"
+    assert res.stderr == "", res.stderr

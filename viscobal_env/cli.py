@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -10,10 +11,15 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.registry import CONTROLLERS, ESTIMATORS
 from viscobal_env.errors import ConfigError
 
-CONTROLLER_CHOICES = ("joint-pd", "tsid-rigid", "adm-ctrl")
+CONTROLLER_CHOICES = ("joint-pd", *CONTROLLERS)
 NOISE_CHOICES = ("off", "published", "paper")
+#: Longest ``simulate --duration`` [s]: the 1 kHz log of 600 s takes about 0.3 GB.
+MAX_SIMULATE_DURATION = 600.0
+#: Controllers that accept ``--paper-form``.
+PAPER_FORM_CONTROLLERS = ("tsid-rigid",)
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -41,12 +47,24 @@ def _build_parser() -> argparse.ArgumentParser:
         "--controller", default="joint-pd", choices=CONTROLLER_CHOICES, help="controller (default joint-pd)"
     )
     sim.add_argument(
-        "--gains", type=int, default=0, metavar="INDEX", help="gain set index, 0 = largest w_u (default 0)"
+        "--gains",
+        type=int,
+        default=None,
+        metavar="INDEX",
+        help="gain set index of a model-based controller, 0 = largest w_u (default 0)",
     )
     sim.add_argument(
         "--paper-form", action="store_true", help="TSID-Rigid as the paper writes it (momentum task, friction cones)"
     )
-    sim.add_argument("--duration", type=float, default=6.0, help="episode length [s] (default 6)")
+    sim.add_argument(
+        "--estimator",
+        default=None,
+        choices=ESTIMATORS,
+        help="state estimate of a model-based controller (default: ekf with --noise, kinematic without)",
+    )
+    sim.add_argument(
+        "--duration", type=float, default=6.0, help=f"episode length [s], at most {MAX_SIMULATE_DURATION:g} (default 6)"
+    )
     sim.add_argument(
         "--noise",
         default="off",
@@ -70,9 +88,13 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--format", default="npz", choices=("npz", "csv"), help="trajectory file format (default npz)")
     sim.add_argument("--out", default="runs/simulate", help="output directory (default runs/simulate)")
 
-    tune = sub.add_parser("tune", help="LQR gain tuning: print the gain tables and write the gain file")
-    tune.add_argument(
-        "--out", default=None, help="gain file to write (default: the packaged controllers/data/gains.json)"
+    tune = sub.add_parser("tune", help="LQR gain tuning: print the gain tables and write a gain file")
+    where = tune.add_mutually_exclusive_group()
+    where.add_argument("--out", default="gains.json", help="gain file to write (default gains.json here)")
+    where.add_argument(
+        "--update-package",
+        action="store_true",
+        help="overwrite the packaged controllers/data/gains.json, which the controllers load",
     )
 
     bench = sub.add_parser("bench", help="run benchmarks; one line per benchmark")
@@ -89,6 +111,9 @@ def _simulate(args: argparse.Namespace) -> int:
     from viscobal_env.sensors import NoiseParams, SensorModel
     from viscobal_env.sim import Simulator
 
+    _check_simulate_args(args)
+    out = Path(args.out)
+    check_writable_dir("--out", out)
     alpha = parse_stiffness(args.stiffness)
     config = SimConfig(
         stiffness_multiplier=alpha, torque_filter_cutoff_hz=args.torque_filter, joint_coulomb=args.coulomb
@@ -100,7 +125,10 @@ def _simulate(args: argparse.Namespace) -> int:
         from controllers.registry import make_controller
 
         options = {"paper_form": True} if args.paper_form else {}
-        controller = make_controller(args.controller, gain_index=args.gains, alpha=alpha, **options)
+        estimator = args.estimator or ("kinematic" if args.noise == "off" else "ekf")
+        controller = make_controller(
+            args.controller, gain_index=args.gains or 0, alpha=alpha, estimator=estimator, **options
+        )
     sensors, rng = None, None
     if args.noise != "off":
         params = NoiseParams() if args.noise == "published" else NoiseParams.paper_table3()
@@ -120,7 +148,6 @@ def _simulate(args: argparse.Namespace) -> int:
         )
     wall = time.perf_counter() - t0
     traj.metadata.update({"stiffness_multiplier": alpha, "noise": args.noise, "seed": args.seed})
-    out = Path(args.out)
     data_path = traj.save(out / f"trajectory.{args.format}")
     plot_path = plot_trajectory(traj, out / "trajectory.png", title=f"{args.controller}, alpha = {alpha:g}")
     com = traj.signals["com"]
@@ -137,6 +164,29 @@ def _simulate(args: argparse.Namespace) -> int:
         )
     print(f"wrote {data_path} and {plot_path}")
     return 0
+
+
+def _check_simulate_args(args: argparse.Namespace) -> None:
+    """Reject option combinations ``simulate`` cannot honour, before anything runs."""
+    if not 0.0 < args.duration <= MAX_SIMULATE_DURATION:
+        raise ConfigError(f"--duration must be in (0, {MAX_SIMULATE_DURATION:g}] s, got {args.duration:g}")
+    if args.controller == "joint-pd":
+        for flag, given in (("--gains", args.gains is not None), ("--estimator", args.estimator is not None)):
+            if given:
+                raise ConfigError(f"{flag} needs a model-based controller (one of {list(CONTROLLERS)}), got joint-pd")
+    if args.paper_form and args.controller not in PAPER_FORM_CONTROLLERS:
+        raise ConfigError(f"--paper-form needs --controller in {list(PAPER_FORM_CONTROLLERS)}, got {args.controller}")
+
+
+def check_writable_dir(flag: str, path: Path) -> None:
+    """Create directory ``path`` and check a file can be written there, or raise ``ConfigError``."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".viscobal-write-check-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"{flag} must be a directory viscobal can write, got {str(path)!r}: {exc}") from None
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -158,8 +208,10 @@ def _tune(args: argparse.Namespace) -> int:
     from controllers.lqr_tuning import format_tables, write_gain_file
     from controllers.registry import GAIN_FILE
 
+    target = GAIN_FILE if args.update_package else Path(args.out)
+    check_writable_dir("--out", target.parent)
     print(format_tables())
-    path = write_gain_file(args.out if args.out is not None else GAIN_FILE)
+    path = write_gain_file(target)
     print(f"wrote {path}")
     return 0
 
@@ -184,6 +236,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"viscobal {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader of our output went away (e.g. ``| head -1``): stop quietly, as Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except OSError as exc:
+        print(f"viscobal {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     return 1
 
 
