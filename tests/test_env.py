@@ -332,3 +332,16 @@ def test_controller_policy_failure_ends_the_episode_through_evaluate_policy(monk
     assert reasons == [GIVE_UP_REASON, GIVE_UP_REASON]
     assert policy.failures[0].startswith("tsid-flex-k failed at t = 0.029 s: QP solve failed")
     assert np.isnan(policy.predict(np.zeros(23, np.float32))[0]).all()  # stays failed until the next start
+
+
+def test_the_readme_env_snippet_runs_what_it_shows():
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)  # noqa: S102 - the README's own example
+    assert scope["env"].unwrapped.factors["scenario"] == "soft-noisy"
+    assert scope["env"].get_episode_lengths() == [6000, 6000]  # both evaluated episodes stood 6 s
+    assert scope["train_env"].unwrapped.factors["stiffness"] == 0.05
