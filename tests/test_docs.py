@@ -1,0 +1,30 @@
+"""The repository's citations point into its own documents, and every cited section exists."""
+
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).parents[1]
+EXTERNAL = "reference" + "-facts"  # the authors' notes that were never part of this repository
+
+
+def _tracked_text_files() -> list[Path]:
+    names = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    return [ROOT / n for n in names if Path(n).suffix in {".py", ".md", ".json", ".toml", ".txt", ".yml", ".cfg"}]
+
+
+def test_no_citation_of_a_document_outside_the_repository():
+    offenders = [str(p.relative_to(ROOT)) for p in _tracked_text_files() if EXTERNAL in p.read_text()]
+    assert offenders == []
+
+
+def test_every_cited_model_section_exists():
+    headings = set(re.findall(r"^#{2,3} (\d+(?:\.\d+)?)[ .]", (ROOT / "docs/model.md").read_text(), re.M))
+    table_rows = set(re.findall(r"^\| (8\.\d+) ", (ROOT / "docs/model.md").read_text(), re.M))
+    cited = set()
+    for path in _tracked_text_files():
+        for group in re.findall(r"docs/model\.md\s+§§?([\d.,\s\-and]+)", path.read_text()):
+            cited.update(re.findall(r"\d+(?:\.\d+)?", group))
+    assert cited, "no citation found"
+    missing = sorted(cited - headings - table_rows)
+    assert missing == [], f"cited sections missing from docs/model.md: {missing}"
