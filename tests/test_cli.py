@@ -6,8 +6,8 @@ import sys
 
 import numpy as np
 
-from viscobal_env.bench import run_suite
-from viscobal_env.cli import main
+from viscobal.bench import run_suite
+from viscobal.cli import main
 
 
 def test_simulate_writes_trajectory_and_plot(tmp_path, capsys):
@@ -94,7 +94,7 @@ def test_simulate_with_a_model_based_controller(tmp_path, capsys):
 
 def test_simulate_accepts_every_registered_controller_name():
     from controllers.registry import CONTROLLERS
-    from viscobal_env.cli import CONTROLLER_CHOICES
+    from viscobal.commands.simulate import CONTROLLER_CHOICES
 
     assert set(CONTROLLER_CHOICES) == {"joint-pd", *CONTROLLERS}
 
@@ -127,7 +127,7 @@ def test_tune_never_writes_the_package_by_default(tmp_path, monkeypatch):
 
 
 def test_output_piped_into_head_ends_quietly():
-    cmd = f"{sys.executable} -m viscobal_env.cli bench sim --json --runs 2 | head -1"
+    cmd = f"{sys.executable} -m viscobal.cli bench sim --json --runs 2 | head -1"
     res = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300)
     assert json.loads(res.stdout)["name"] == "sim_control_step"
     assert res.stderr == "", res.stderr

@@ -10,7 +10,7 @@ from eval.analysis import Point, aggregate, pareto_optimal
 from eval.grid import RunSpec, build_grid
 from eval.metrics import UNSTABLE_STATE_COST, score_run, snap_cost, state_cost
 from eval.runner import read_results_csv, read_run, run_grid
-from viscobal_env.cli import main
+from viscobal.cli import main
 
 SMALL = [
     RunSpec("soft", "tsid-flex-k", 2, 0, 0.3),
