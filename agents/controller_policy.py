@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 
 from controllers.registry import check_controller_name, make_controller
-from viscobal_env.biped_env import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.errors import ControllerFailure
+from viscobal_env.layout import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 

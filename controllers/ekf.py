@@ -77,11 +77,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from controllers.estimation import Estimate
 from viscobal_env import kernels as vk
 from viscobal_env.errors import DimensionError
+from viscobal_env.jit import kernel
 from viscobal_env.model import BipedModel, ModelTerms
 from viscobal_env.sensors import Measurement
 from viscobal_env.validation import check_nonnegative, check_positive
@@ -187,14 +187,14 @@ DEFAULT_PARAMS = EkfParams()
 # ---- generic linear Kalman-filter core ---------------------------------------------------------
 # Products are written row by row (out[i, :] += a * B[k, :]) rather than as dot products: the
 # independent updates pipeline, where 13-term dot products would wait on each addition.
-@njit(cache=True, error_model="numpy")
+@kernel
 def _matmul(A, B, out):
     """Matrix product out = A B; out must not alias A or B."""
     out[:, :] = 0.0
     _matmul_add(A, B, out)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _matmul_add(A, B, out):
     """Accumulating product out += A B, skipping zero entries of A; out must not alias A or B."""
     for i in range(A.shape[0]):
@@ -205,7 +205,7 @@ def _matmul_add(A, B, out):
                     out[i, j] += a * B[k, j]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _transpose(A, out):
     """Transpose out = A^T."""
     for i in range(A.shape[0]):
@@ -213,7 +213,7 @@ def _transpose(A, out):
             out[j, i] = A[i, j]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _symmetrize(P):
     """P <- (P + P^T) / 2: the covariance stays exactly symmetric despite rounding."""
     n = P.shape[0]
@@ -224,7 +224,7 @@ def _symmetrize(P):
             P[j, i] = s
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def kf_predict_covariance(P, F, Q, W):
     """Covariance prediction P <- F P F^T + Q, in place (P symmetric: F P F^T = F (F P)^T).
 
@@ -243,7 +243,7 @@ def kf_predict_covariance(P, F, Q, W):
     _symmetrize(P)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _cholesky_in_place(S):
     """Overwrite the lower triangle of S with L, S = L L^T; False if S is not positive definite."""
     m = S.shape[0]
@@ -263,7 +263,7 @@ def _cholesky_in_place(S):
     return True
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _cholesky_solve_rows(L, B):
     """B <- S^-1 B in place for S = L L^T (m, m) and B (m, n): forward then back substitution."""
     m, n = B.shape
@@ -285,7 +285,7 @@ def _cholesky_solve_rows(L, B):
             B[r, j] *= d
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def kf_update(x, P, H, R, z, K, y, S, Wmn, Wnn):
     """Measurement update with the Joseph-form covariance, in place on (x, P).
 
@@ -395,7 +395,7 @@ class LinearKalmanFilter:
 
 
 # ---- the momentum model -------------------------------------------------------------------------
-@njit(cache=True, error_model="numpy")
+@kernel
 def predict_state(x, u, p, dt, mass, gravity, out):
     """The Taylor prediction map s+ = taylor(s, u, p) of the module docstring.
 
@@ -441,7 +441,7 @@ def predict_state(x, u, p, dt, mass, gravity, out):
         out[IDF + j] = x[IDF + j] + dt * u[j]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def fill_angular_row(F, x, p, dt):
     """Write the published l-row of the transition Jacobian at state x into F[IL, :].
 
@@ -471,7 +471,7 @@ def fill_angular_row(F, x, p, dt):
         F[IL, IDF + 2 * i + 1] = dt2h * ay
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _ekf_step(ws, terms, f_meas, u):
     """One predict(optional)+update step on MomentumEKF's flat workspace ``ws``.
 

@@ -1,16 +1,13 @@
-"""Compiled dense linear algebra of the controllers' QP layer.
-
-Kept in one file, and calling nothing compiled elsewhere, because numba's on-disk cache is
-invalidated per source file (a caller could otherwise keep a stale copy of its callee).
-"""
+"""Compiled dense linear algebra of the controllers' QP layer (``viscobal_env.jit.kernel``)."""
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from viscobal_env.jit import kernel
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def kkt_solve(H, g, C, d, kkt, sol):
     """Solve [[H, C^T], [C, 0]] [x; lam] = [-g; d] by LU with partial pivoting, in place.
 
@@ -38,7 +35,7 @@ def kkt_solve(H, g, C, d, kkt, sol):
     return _lu_solve(kkt, sol, size)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _lu_solve(kkt, sol, size):
     """Solve kkt[:size, :size] z = sol[:size] in place by LU with partial pivoting.
 
@@ -92,7 +89,7 @@ def _lu_solve(kkt, sol, size):
     return min_ratio
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def working_set_solve(H, g, C, d, G, lo, up, side, tol, kkt, sol, x, y, info):
     """KKT point of a working set of min 1/2 x'Hx + g'x s.t. C x = d, lo <= G x <= up.
 
@@ -175,7 +172,7 @@ def working_set_solve(H, g, C, d, G, lo, up, side, tol, kkt, sol, x, y, info):
         info[2] = worst_row
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def viability_bounds(s, ds, s_max_in, a_max_in, horizon, margin, out):
     """Per-row upper bounds on s'' of ``controllers.tsid_flex_k.viability_upper_bounds``, into ``out``."""
     d2 = horizon * horizon
@@ -207,7 +204,7 @@ def viability_bounds(s, ds, s_max_in, a_max_in, horizon, margin, out):
         out[i] = min(u_a, u_c)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def tsid_equality_rows(M, h, Jc, rhs4, rigid_contacts, C, d):
     """Equality rows of the TSID QPs over x = (v' 7, f 4, tau 4), written into (C (11, 15), d).
 
@@ -233,7 +230,7 @@ def tsid_equality_rows(M, h, Jc, rhs4, rigid_contacts, C, d):
         d[7 + j] = rhs4[j]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def least_squares_rows(A, b, w2, H, grad):
     """Add w2 || A v' - b ||^2 to (H, grad) over the first A.shape[1] variables (H += w2 A'A, grad -= w2 A'b)."""
     k = A.shape[0]
@@ -252,7 +249,7 @@ def least_squares_rows(A, b, w2, H, grad):
                 H[j, i] += w2 * s
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def force_distribution_terms(
     com, com_vel, com_ref, ang_mom, theta, robot_inertia, foot_pos, mass, gravity, kp, kd, reg, H, grad
 ):
@@ -272,7 +269,7 @@ def force_distribution_terms(
         H[i, i] += reg
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def flex_k_task(
     com,
     com_vel,
@@ -333,7 +330,7 @@ def flex_k_task(
             A[r, j] = -K * acc
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def admittance_foot_acceleration(f_est, df_est, f_des, K, kf, kp_adm, kd_adm, rest_deflection, position_form, out):
     """Desired foot accelerations p''* of TSID-Adm (``controllers.tsid_adm``), into ``out``.
 
@@ -350,7 +347,7 @@ def admittance_foot_acceleration(f_est, df_est, f_des, K, kf, kp_adm, kd_adm, re
             out[i] = kd_adm * (-kf * (f_des[i] - f_est[i]) - p_vel)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def flex_k_cone_rows(B, f, df, Jc, Jc_dot_v, K, limit, a_max, horizon, margin, s, ds, bounds, G, upper):
     """Friction-cone rows of TSID-Flex-K on f'' = -K (Jc v' + Jc' v): G v' <= upper.
 

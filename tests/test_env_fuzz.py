@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from agents.residual import VisoElasticBalanceResidualEnv
-from viscobal_env import kernels as k
+from viscobal_env import env_kernels as ek
 from viscobal_env.biped_env import OPTION_KEYS, VisoElasticBalanceEnv
 
 STEPS = 25  # control steps run after each accepted input
@@ -180,7 +180,7 @@ def test_hostile_actions_and_one_compiled_signature():
             outcomes["episodes"] += 1
             env.reset(seed=int(rng.integers(2**31)))
     assert min(outcomes["accepted"], outcomes["rejected"]) >= 50, outcomes
-    assert len(k.env_control_step.signatures) == 1, k.env_control_step.signatures
+    assert len(ek.env_control_step.signatures) == 1, ek.env_control_step.signatures
 
 
 def test_hostile_residual_arguments():

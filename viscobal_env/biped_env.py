@@ -10,41 +10,31 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from viscobal_env import env_kernels as ek
 from viscobal_env import kernels as k
 from viscobal_env import validation
 from viscobal_env.config import COULOMB_PRESETS, SimConfig
 from viscobal_env.episode import FallCriteria
 from viscobal_env.errors import ConfigError
+from viscobal_env.layout import (
+    OBS_BASE_POSE,
+    OBS_BASE_VEL,
+    OBS_FORCE_RATES,
+    OBS_FORCES,
+    OBS_HIGH,
+    OBS_JOINT_POS,
+    OBS_JOINT_VEL,
+    OBS_LOG10_ALPHA,
+    OBS_LOW,
+    OBS_SIZE,
+    OBSERVATION_STRUCTURE,
+    TORQUE_LIMITS,
+)
 from viscobal_env.model import BipedModel
 from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ, SCENARIOS
 from viscobal_env.sensors import NoiseParams, SensorModel
 from viscobal_env.sim import Simulator, study_initial_state
 
-#: Joint torque at action +-1 (rhip [N m], rknee [N], lhip [N m], lknee [N]).
-TORQUE_LIMITS = np.array([300.0, 1500.0, 300.0, 1500.0])
-#: Observation layout: name -> slice (see the class docstring for units).
-OBSERVATION_STRUCTURE: dict[str, slice] = {
-    "joint_pos": slice(0, 4),
-    "base_pose": slice(4, 7),
-    "base_vel": slice(7, 10),
-    "joint_vel": slice(10, 14),
-    "contact_forces": slice(14, 18),
-    "contact_force_rates": slice(18, 22),
-    "log10_stiffness": slice(22, 23),
-}
-OBS_SIZE = 23
-#: Physical envelope of the observations (a state outside it ends the episode).
-OBS_HIGH = np.array(
-    [10.0, 10.0, 10.0, 10.0]  # joint positions [rad, m]
-    + [100.0, 100.0, math.pi]  # base y, z [m], theta [rad]
-    + [1e3] * 7  # velocities [m/s, rad/s]
-    + [1.0e5] * 4  # contact forces [N] (the simulator's max_contact_force)
-    + [1.0e9] * 4  # force rates [N/s]
-    + [2.0],  # log10 alpha
-    dtype=np.float32,
-)
-OBS_LOW = -OBS_HIGH
-OBS_LOW[22] = -4.0
 OBS_HIGH64 = OBS_HIGH.astype(np.float64)
 OBS_LOW64 = OBS_LOW.astype(np.float64)
 OBS_BOUNDS64 = np.stack([OBS_LOW64, OBS_HIGH64])
@@ -338,8 +328,8 @@ class VisoElasticBalanceEnv(gym.Env):
         self._human_fig = None
         self.factors: dict[str, Any] = {}
         self._obs64 = np.zeros(OBS_SIZE)
-        self._work = np.zeros(k.ENV_WORK_SIZE)  # CoM reference, previous jerk, push wrench, scalars
-        self._terms = np.zeros(k.ENV_OUT_SIZE)
+        self._work = np.zeros(ek.ENV_WORK_SIZE)  # CoM reference, previous jerk, push wrench, scalars
+        self._terms = np.zeros(ek.ENV_OUT_SIZE)
 
     # ---- episode --------------------------------------------------------------------------------
     def _draw_factors(self, options: dict[str, Any]) -> dict[str, Any]:
@@ -413,11 +403,11 @@ class VisoElasticBalanceEnv(gym.Env):
         self._com = sim.report[k.R_COM : k.R_COM + 2].copy()
         work = self._work
         work[:] = 0.0
-        work[k.W_COM_REF : k.W_COM_REF + 2] = self._com_ref
-        work[k.W_JERK : k.W_JERK + 2] = sim.report[k.R_JCOM : k.R_JCOM + 2]  # updated by each step
-        work[k.W_LOG10_ALPHA] = math.log10(sim.config.stiffness_multiplier)
-        work[k.W_MU] = sim.config.friction_coefficient
-        work[k.W_DT] = self.control_period
+        work[ek.W_COM_REF : ek.W_COM_REF + 2] = self._com_ref
+        work[ek.W_JERK : ek.W_JERK + 2] = sim.report[k.R_JCOM : k.R_JCOM + 2]  # updated by each step
+        work[ek.W_LOG10_ALPHA] = math.log10(sim.config.stiffness_multiplier)
+        work[ek.W_MU] = sim.config.friction_coefficient
+        work[ek.W_DT] = self.control_period
         self._state_sq_sum = 0.0  # sum over samples 0..n-1 of |c_i - c*|^2 [m^2]
         self._snap_sq_sum = 0.0  # sum over samples 0..n-2 of |snap_i|^2 (the last snap counts 0)
         self._last_snap_sq = 0.0
@@ -435,17 +425,13 @@ class VisoElasticBalanceEnv(gym.Env):
             raise RuntimeError("call reset() before step() (and after an episode ended)")
         action = as_action(action)
         sim = self._sim
-        sim.check_steppable()
         push = self.factors["push"]
         work = self._work
-        work[k.W_WRENCH] = 0.0
+        work[ek.W_WRENCH] = 0.0
         if push is not None and push["time"] <= sim.time < push["time"] + push["duration"]:
-            work[k.W_WRENCH] = push["force"]
+            work[ek.W_WRENCH] = push["force"]
         terms = self._terms
-        status = k.env_control_step(
-            self.model.packed, sim._sp, sim._x, sim.terms.buffer, action, self.torque_limits, work, self._obs64,
-            OBS_BOUNDS64, terms,
-        )  # fmt: skip
+        status = sim.advance(ek.env_control_step, action, self.torque_limits, work, self._obs64, OBS_BOUNDS64, terms)
         if status < 0:
             if np.isnan(action).all():
                 return self._give_up()
@@ -453,11 +439,11 @@ class VisoElasticBalanceEnv(gym.Env):
                 f"action must be finite (4 joint torques in [-1, 1]; all-NaN is the give-up signal), "
                 f"got {action.tolist()}"
             )
-        ok = sim.finish_step(status)
+        ok = status == k.STATUS_OK
         self._steps += 1
         obs = self._obs64.astype(np.float32) if self._sensors is None else self._get_obs()
         self._last_obs = obs
-        state_sq, snap_sq = terms[k.E_STATE_SQ], terms[k.E_SNAP_SQ]
+        state_sq, snap_sq = terms[ek.E_STATE_SQ], terms[ek.E_SNAP_SQ]
         self._state_sq_sum += state_sq
         self._snap_sq_sum += self._last_snap_sq
         self._last_snap_sq = snap_sq
@@ -465,8 +451,8 @@ class VisoElasticBalanceEnv(gym.Env):
         r_state, r_snap = -w["state"] * state_sq, -w["snap"] * snap_sq
         reward = w["alive"] + r_state + r_snap
         fall = self.fall
-        normal = ok and terms[k.E_TILT] <= fall.max_base_tilt and terms[k.E_COM_Z] >= fall.min_com_height
-        why = "" if normal and terms[k.E_IN_BOUNDS] == 1.0 else self._termination_reason(ok, terms)
+        normal = ok and terms[ek.E_TILT] <= fall.max_base_tilt and terms[ek.E_COM_Z] >= fall.min_com_height
+        why = "" if normal and terms[ek.E_IN_BOUNDS] == 1.0 else self._termination_reason(ok, terms)
         if not why and self._sensors is not None and not self.observation_space.contains(obs):
             why = "the measured (noisy) observation left its envelope (observation_space bounds)"
         terminated = bool(why)
@@ -476,7 +462,7 @@ class VisoElasticBalanceEnv(gym.Env):
             reward_alive=w["alive"],
             reward_state=r_state,
             reward_snap=r_snap,
-            action_clipped=terms[k.E_CLIPPED] == 1.0,
+            action_clipped=terms[ek.E_CLIPPED] == 1.0,
             diverged=not ok,
             fell=ok and terminated,
             termination_reason=why,
@@ -517,10 +503,10 @@ class VisoElasticBalanceEnv(gym.Env):
     def _termination_reason(self, ok: bool, terms: np.ndarray) -> str:
         if not ok:
             return self._sim.divergence_reason
-        fell = self.fall.why_fallen(self._sim.q, terms[k.E_COM_Z])
+        fell = self.fall.why_fallen(self._sim.q, terms[ek.E_COM_Z])
         if fell:
             return fell
-        if terms[k.E_IN_BOUNDS] == 0.0:
+        if terms[ek.E_IN_BOUNDS] == 0.0:
             return "the observation left its physical envelope (observation_space bounds)"
         return ""
 
@@ -530,17 +516,18 @@ class VisoElasticBalanceEnv(gym.Env):
         obs = self._obs64
         log10_alpha = math.log10(sim.config.stiffness_multiplier)
         if self._sensors is None:
-            k.env_observation(sim._x, log10_alpha, obs)
+            sim.observe(ek.env_observation, log10_alpha, obs)
         else:
             meas = self._sensors.measure(sim.time, sim.q, sim.v, sim.f, sim.df, self.np_random)
             q = meas.q
-            obs[0:4] = q[4:]
-            obs[4:6] = q[0:2]
-            obs[6] = math.atan2(q[3], q[2])
-            obs[7:14] = meas.v
-            obs[14:18] = meas.f
-            obs[18:22] = meas.df
-            obs[22] = log10_alpha
+            obs[OBS_JOINT_POS : OBS_JOINT_POS + 4] = q[4:]
+            obs[OBS_BASE_POSE : OBS_BASE_POSE + 2] = q[0:2]
+            obs[OBS_BASE_POSE + 2] = math.atan2(q[3], q[2])
+            obs[OBS_BASE_VEL : OBS_BASE_VEL + 3] = meas.v[:3]
+            obs[OBS_JOINT_VEL : OBS_JOINT_VEL + 4] = meas.v[3:]
+            obs[OBS_FORCES : OBS_FORCES + 4] = meas.f
+            obs[OBS_FORCE_RATES : OBS_FORCE_RATES + 4] = meas.df
+            obs[OBS_LOG10_ALPHA] = log10_alpha
         return obs.astype(np.float32)
 
     def _state_info(self, terms: np.ndarray) -> dict[str, Any]:
@@ -551,15 +538,15 @@ class VisoElasticBalanceEnv(gym.Env):
         state cost sqrt(sum |c_i - c*|^2 / n), snap cost sqrt(sum_{i < n-1} |s_i|^2 / n).
         """
         block = terms.copy()
-        flags = block[k.E_SAT : k.E_CONTACT + 2] > 0.0
+        flags = block[ek.E_SAT : ek.E_CONTACT + 2] > 0.0
         return {
-            "com": block[k.E_COM : k.E_COM + 2],
-            "com_vel": block[k.E_VCOM : k.E_VCOM + 2],
-            "com_acc": block[k.E_ACOM : k.E_ACOM + 2],
-            "com_jerk": block[k.E_JCOM : k.E_JCOM + 2],
-            "com_snap": block[k.E_SNAP_Y : k.E_SNAP_Z + 1],
+            "com": block[ek.E_COM : ek.E_COM + 2],
+            "com_vel": block[ek.E_VCOM : ek.E_VCOM + 2],
+            "com_acc": block[ek.E_ACOM : ek.E_ACOM + 2],
+            "com_jerk": block[ek.E_JCOM : ek.E_JCOM + 2],
+            "com_snap": block[ek.E_SNAP_Y : ek.E_SNAP_Z + 1],
             "com_ref": self._com_ref.copy(),
-            "contact_forces": block[k.E_FORCES : k.E_FORCES + 4],
+            "contact_forces": block[ek.E_FORCES : ek.E_FORCES + 4],
             "in_contact": flags[2:4],
             "friction_cone_saturated": flags[0:2],
             "time": self._sim.time,
@@ -568,11 +555,11 @@ class VisoElasticBalanceEnv(gym.Env):
     def _get_reset_info(self) -> dict[str, Any]:
         sim = self._sim
         terms = self._terms
-        k.env_step_terms(
-            sim._x, self._com, self._com_ref, self._work[k.W_JERK : k.W_JERK + 2].copy(),
+        sim.observe(
+            ek.env_step_terms, self._com, self._com_ref, self._work[ek.W_JERK : ek.W_JERK + 2].copy(),
             sim.config.friction_coefficient, self.control_period, self._obs64, OBS_LOW64, OBS_HIGH64, terms,
         )  # fmt: skip
-        terms[k.E_SNAP_Y : k.E_SNAP_SQ + 1] = 0.0  # no step yet
+        terms[ek.E_SNAP_Y : ek.E_SNAP_SQ + 1] = 0.0  # no step yet
         return {"factors": dict(self.factors), **self._state_info(terms)}
 
     # ---- rendering ------------------------------------------------------------------------------
@@ -589,7 +576,7 @@ class VisoElasticBalanceEnv(gym.Env):
         frame = self._renderer.frame(
             FrameState(
                 body_points=self._body_points(),
-                rest_positions=sim._rest.copy(),
+                rest_positions=sim.contact_anchors,
                 forces=sim.f.copy(),
                 in_contact=sim.in_contact,
                 com=sim.terms.com.copy(),

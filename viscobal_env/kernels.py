@@ -1,8 +1,7 @@
-"""Compiled hot path: closed-form planar rigid-body terms, contact law, integrator, control step.
+"""Compiled physics: closed-form planar rigid-body terms, contact law, integrator, control step.
 
-Every numba kernel of the simulator lives in this one module on purpose: numba's on-disk cache
-(``cache=True``) is invalidated per source file, so a kernel that called a kernel in another
-file could keep running a stale compiled copy of its callee after an edit.
+The kernels of the Gym task (observation, reward inputs) are in ``viscobal_env.env_kernels``;
+``viscobal_env.jit.kernel`` keeps the on-disk cache of both consistent across files.
 
 Rigid-body terms (``rigid_body_terms``)
 ---------------------------------------
@@ -36,7 +35,8 @@ offset of each quantity. ``viscobal_env.model.ModelTerms`` exposes named views o
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from viscobal_env.jit import kernel
 
 # ---- parameter vector (viscobal_env.robot.BipedParams.to_array field order) -----------------
 P_BASE_M, P_BASE_I, P_BASE_CY, P_BASE_CZ = 0, 1, 2, 3
@@ -108,7 +108,7 @@ X_SCRATCH = X_REPORT + REPORT_SIZE  # sub-step scratch: gen, rhs, vdot, dq (7 ea
 STATE_SIZE = X_SCRATCH + 36 + 49
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _point(p, q, v, leg, ct, st, on_shank, ly, lz, out):
     """Position, 2x7 Jacobian and drift of a body-fixed point (layout: pos 2, J 14, drift 2).
 
@@ -172,7 +172,7 @@ def _point(p, q, v, leg, ct, st, on_shank, ly, lz, out):
     out[17] = dz
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def rigid_body_terms(p, q, v, full, terms):
     """Fill ``terms`` with M, h, contact kinematics and (if ``full``) CoM and momentum terms.
 
@@ -255,7 +255,7 @@ def rigid_body_terms(p, q, v, full, terms):
         _centroidal_terms(p, v, terms)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _centroidal_terms(p, v, terms):
     """CoM, its Jacobian and drift, and the centroidal angular momentum (needs the point scratch)."""
     sc = terms[OFF_SCRATCH:]
@@ -305,7 +305,7 @@ def _centroidal_terms(p, v, terms):
     terms[OFF_DAGV] = dagv
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def integrate_configuration(q, dq, q_out):
     """q_out = q (+) dq on R^2 x SO(2) x R^4, the planar joint's Lie-group update.
 
@@ -336,7 +336,7 @@ def integrate_configuration(q, dq, q_out):
         q_out[4 + j] = q[4 + j] + dq[3 + j]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def cholesky_solve(A, b, chol, x):
     """Solve A x = b for a 7x7 symmetric positive-definite A (``chol`` is a 49-entry scratch).
 
@@ -366,7 +366,7 @@ def cholesky_solve(A, b, chol, x):
         x[i] = t / chol[7 * i + i]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def contact_forces(pf, vf, rest, in_contact, sim_params, f, df):
     """Visco-elastic point contacts, per foot i (rows 2i, 2i+1 = y, z), in place.
 
@@ -416,7 +416,7 @@ def contact_forces(pf, vf, rest, in_contact, sim_params, f, df):
         df[iz] = -kz * vf[iz]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def control_step(p, sp, x, terms):
     """Advance the state by one control period: ``n_substeps`` sub-steps with the command held.
 
@@ -571,7 +571,7 @@ def control_step(p, sp, x, terms):
     return status
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def centroidal_force_terms(terms, f, df, report):
     """Angular momentum L (kinematic) and L', L'' from the contact forces, about the CoM.
 
@@ -600,73 +600,7 @@ def centroidal_force_terms(terms, f, df, report):
     report[R_DDL] = ddl
 
 
-# ---- Gymnasium env: per-step observation, reward inputs and checks ---------------------------
-E_STATE_SQ, E_SNAP_Y, E_SNAP_Z, E_SNAP_SQ, E_TILT, E_COM_Z, E_IN_BOUNDS = range(7)
-E_SAT = 7  # (2,) friction-cone saturation, left, right (1/0)
-E_CONTACT = 9  # (2,) in contact, left, right (1/0)
-E_COM, E_VCOM, E_ACOM, E_JCOM = 11, 13, 15, 17  # (2,) each: the CoM state after the step
-E_FORCES = 19  # (4,) contact forces
-E_CLIPPED = 23  # 1 if the action was clipped to [-1, 1]
-ENV_OUT_SIZE = 24
-
-
-@njit(cache=True, error_model="numpy")
-def env_observation(x, log10_alpha, obs):
-    """The exact (noise-free) observation of ``VisoElasticBalance-v0`` from the state buffer."""
-    for j in range(4):
-        obs[j] = x[X_Q + 4 + j]
-    obs[4] = x[X_Q]
-    obs[5] = x[X_Q + 1]
-    obs[6] = np.arctan2(x[X_Q + 3], x[X_Q + 2])
-    for j in range(7):
-        obs[7 + j] = x[X_V + j]
-    for j in range(4):
-        obs[14 + j] = x[X_F + j]
-        obs[18 + j] = x[X_DF + j]
-    obs[22] = log10_alpha
-
-
-@njit(cache=True, error_model="numpy")
-def env_step_terms(x, com_before, com_ref, jerk_prev, mu, dt, obs, obs_low, obs_high, out):
-    """Reward inputs and checks after a control step; updates ``jerk_prev`` to the new jerk.
-
-    out (``E_*`` offsets): |c_before - c*|^2, snap (y, z) = (j - j_prev) / dt, |snap|^2, base
-    tilt |theta|, CoM height, observation inside [obs_low, obs_high] (1/0), friction-cone
-    saturation per foot (1/0: in contact, f_z > 0 and |f_y| >= mu f_z), contact flags, the CoM
-    position, velocity, acceleration and jerk, and the contact forces.
-    """
-    rep = X_REPORT
-    out[E_STATE_SQ] = (com_before[0] - com_ref[0]) ** 2 + (com_before[1] - com_ref[1]) ** 2
-    sy = (x[rep + R_JCOM] - jerk_prev[0]) / dt
-    sz = (x[rep + R_JCOM + 1] - jerk_prev[1]) / dt
-    jerk_prev[0] = x[rep + R_JCOM]
-    jerk_prev[1] = x[rep + R_JCOM + 1]
-    out[E_SNAP_Y] = sy
-    out[E_SNAP_Z] = sz
-    out[E_SNAP_SQ] = sy * sy + sz * sz
-    out[E_TILT] = abs(np.arctan2(x[X_Q + 3], x[X_Q + 2]))
-    out[E_COM_Z] = x[rep + R_COM + 1]
-    inside = 1.0
-    for i in range(obs.shape[0]):
-        if not (obs_low[i] <= obs[i] <= obs_high[i]):
-            inside = 0.0
-    out[E_IN_BOUNDS] = inside
-    for foot in range(2):
-        fy = x[X_F + 2 * foot]
-        fz = x[X_F + 2 * foot + 1]
-        on = x[X_CONTACT + foot] > 0.0 and fz > 0.0 and abs(fy) >= mu * fz * (1.0 - 1e-9)
-        out[E_SAT + foot] = 1.0 if on else 0.0
-        out[E_CONTACT + foot] = x[X_CONTACT + foot]
-    for j in range(2):
-        out[E_COM + j] = x[rep + R_COM + j]
-        out[E_VCOM + j] = x[rep + R_VCOM + j]
-        out[E_ACOM + j] = x[rep + R_ACOM + j]
-        out[E_JCOM + j] = x[rep + R_JCOM + j]
-    for j in range(4):
-        out[E_FORCES + j] = x[X_F + j]
-
-
-@njit(cache=True, error_model="numpy")
+@kernel
 def set_base_command(x, wrench):
     """Write a world wrench (F_y [N], F_z [N], M_x [N m]) on the base origin into the command.
 
@@ -678,58 +612,3 @@ def set_base_command(x, wrench):
     x[X_CMD] = c * wrench[0] + s * wrench[1]
     x[X_CMD + 1] = -s * wrench[0] + c * wrench[1]
     x[X_CMD + 2] = wrench[2]
-
-
-@njit(cache=True, error_model="numpy")
-def env_action_torques(action, limits, tau):
-    """Write clip(action, -1, 1) * limits into tau; return 1 if clipped, -1 if non-finite, else 0."""
-    clipped = 0
-    for i in range(4):
-        a = float(action[i])
-        if not np.isfinite(a):
-            return -1
-        if a > 1.0:
-            a = 1.0
-            clipped = 1
-        elif a < -1.0:
-            a = -1.0
-            clipped = 1
-        tau[i] = a * limits[i]
-    return clipped
-
-
-#: Env workspace layout for ``env_control_step``: CoM reference (2), previous jerk (2), push
-#: wrench (3: world F_y, F_z [N], M_x [N m]), log10 alpha, friction coefficient, control period.
-W_COM_REF, W_JERK, W_WRENCH, W_LOG10_ALPHA, W_MU, W_DT = 0, 2, 4, 7, 8, 9
-ENV_WORK_SIZE = 10
-
-
-@njit(cache=True, error_model="numpy")
-def env_control_step(p, sp, x, terms, action, limits, work, obs, bounds, out):
-    """One env step in one call: action -> command, ``control_step``, observation, post-step terms.
-
-    The command is clip(action, -1, 1) * limits on the joints and the world wrench on the base
-    (``set_base_command``). ``work`` is the env workspace
-    (``W_*`` offsets; its previous jerk is updated), ``bounds`` the (2, 23) observation
-    envelope. ``obs`` receives the exact observation (``env_observation``) and ``out`` the
-    ``env_step_terms`` block, plus ``E_CLIPPED``.
-
-    Returns:
-        -1 for a non-finite action (nothing is changed), else the ``control_step`` status.
-    """
-    for i in range(4):
-        if not np.isfinite(action[i]):
-            return -1
-    clipped = env_action_torques(action, limits, x[X_CMD + 3 : X_CMD + 7])
-    set_base_command(x, work[W_WRENCH : W_WRENCH + 3])
-    com_before = np.empty(2)
-    com_before[0] = x[X_REPORT + R_COM]
-    com_before[1] = x[X_REPORT + R_COM + 1]
-    status = control_step(p, sp, x, terms)
-    env_observation(x, work[W_LOG10_ALPHA], obs)
-    env_step_terms(
-        x, com_before, work[W_COM_REF : W_COM_REF + 2], work[W_JERK : W_JERK + 2], work[W_MU], work[W_DT], obs,
-        bounds[0], bounds[1], out,
-    )  # fmt: skip
-    out[E_CLIPPED] = clipped
-    return status

@@ -207,7 +207,7 @@ class Simulator:
         if status == k.STATUS_NONFINITE_INPUT:
             name = "tau" if not np.all(np.isfinite(tau)) else "base_wrench"
             raise ValueError(f"{name} must be finite, got {cmd[3:].tolist() if name == 'tau' else cmd[:3].tolist()}")
-        return self.finish_step(status)
+        return self._finish_step(status)
 
     def check_steppable(self) -> None:
         """Raise ``SimulationDiverged`` unless the simulator may step (reset, not diverged)."""
@@ -216,11 +216,38 @@ class Simulator:
                 f"cannot step: {self.divergence_reason or 'the simulator was never reset'}; call reset()"
             )
 
-    def finish_step(self, status: int) -> bool:
+    def advance(self, step_kernel, *args) -> int:
+        """One control step through a compiled ``step_kernel(p, sp, x, terms, *args) -> status``.
+
+        This is the seam for tasks that run the physics inside a larger compiled call (the Gym
+        env's ``env_kernels.env_control_step``): ``step_kernel`` gets the packed model
+        parameters, this simulator's parameter vector, its state row and model-terms buffer
+        (the ``kernels`` layouts, all flat per-robot arrays) and must either call
+        ``kernels.control_step`` on them exactly once or return a negative status without
+        touching the state (an input it rejects). The simulator then books the step (time, step
+        count, divergence) as ``step`` does.
+
+        Returns:
+            The kernel's status: negative = rejected, nothing changed; ``kernels.STATUS_OK``;
+            or a divergence status (then ``diverged`` is True and ``divergence_reason`` says why).
+
+        Raises:
+            SimulationDiverged: stepping after a divergence, or before ``reset``.
+        """
+        self.check_steppable()
+        status = step_kernel(self.model.packed, self._sp, self._x, self.terms.buffer, *args)
+        if status >= 0:
+            self._finish_step(status)
+        return status
+
+    def observe(self, kernel, *args):
+        """Run a compiled read-only ``kernel(x, *args)`` on the state row (e.g. an observation)."""
+        return kernel(self._x, *args)
+
+    def _finish_step(self, status: int) -> bool:
         """Bookkeeping after a compiled control step (time, step count, divergence).
 
-        Used by ``step`` and by callers that run ``kernels.control_step`` inside a larger
-        compiled call (the Gymnasium env). Returns False if the step diverged.
+        Returns False if the step diverged.
         """
         done = int(self._report[k.R_SUBSTEPS])
         self.time += done * self.config.sub_dt
@@ -232,6 +259,11 @@ class Simulator:
             )
             return False
         return True
+
+    @property
+    def contact_anchors(self) -> np.ndarray:
+        """Current spring rest positions p0 (L y, L z, R y, R z) [m], a copy; set at touchdown."""
+        return self._rest.copy()
 
     # ---- derived measurements -------------------------------------------------------------------
     @property
