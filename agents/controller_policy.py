@@ -28,12 +28,12 @@ from typing import Any
 import numpy as np
 
 from controllers.registry import check_controller_name, make_controller
+from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.errors import ControllerFailure
 from viscobal_env.layout import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
-CONTROL_PERIOD = 1e-3  # [s]
 _INV_LIMITS = 1.0 / TORQUE_LIMITS
 _GIVE_UP = np.full(4, np.nan)  # the env's "cannot act" action
 

@@ -13,7 +13,7 @@ from gymnasium import spaces
 from viscobal_env import env_kernels as ek
 from viscobal_env import kernels as k
 from viscobal_env import validation
-from viscobal_env.config import COULOMB_PRESETS, SimConfig
+from viscobal_env.config import CONTROL_PERIOD, COULOMB_PRESETS, SimConfig
 from viscobal_env.episode import FallCriteria
 from viscobal_env.errors import ConfigError
 from viscobal_env.layout import (
@@ -313,7 +313,7 @@ class VisoElasticBalanceEnv(gym.Env):
         self.random_direction = bool(random_direction)
         self.render_mode = render_mode
         self.frame_skip = frame_skip
-        self.control_period = 1e-3
+        self.control_period = CONTROL_PERIOD
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (self.control_period * frame_skip)))}
         self.observation_structure = dict(OBSERVATION_STRUCTURE)
         self.torque_limits = TORQUE_LIMITS.copy()

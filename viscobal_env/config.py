@@ -14,6 +14,11 @@ import numpy as np
 from viscobal_env.errors import ConfigError
 from viscobal_env.validation import check_finite, check_nonnegative, check_positive
 
+#: The control period of the study [s]: one controller call, one ``Simulator.step``, one env step.
+CONTROL_PERIOD = 1.0e-3
+#: Contact stiffness per foot and axis at alpha = 1 [N/m]: K = alpha * NOMINAL_STIFFNESS.
+NOMINAL_STIFFNESS = 2.0e5
+
 #: Stiffness multipliers alpha of the paper's three grounds: K = alpha * 2e5 N/m.
 STIFFNESS_PRESETS: dict[str, float] = {"soft": 0.01, "medium": 0.1, "stiff": 1.0}
 
@@ -62,11 +67,11 @@ class SimConfig:
     """
 
     stiffness_multiplier: float = 1.0  # [-] alpha; K = alpha * nominal_stiffness
-    nominal_stiffness: float = 2.0e5  # [N/m] per foot and axis at alpha = 1
+    nominal_stiffness: float = NOMINAL_STIFFNESS  # [N/m] per foot and axis at alpha = 1
     damping_ratio: float = 0.3  # [-] zeta in B = 2 zeta sqrt(K) (no mass term, as published)
     friction_coefficient: float = 0.3  # [-] mu of the slip saturation |f_y| <= mu f_z
     slip: bool = True  # saturate the tangential force at the friction cone
-    control_period: float = 1.0e-3  # [s] one call of Simulator.step
+    control_period: float = CONTROL_PERIOD  # [s] one call of Simulator.step
     n_substeps: int = 10  # [-] integration sub-steps per control period
     torque_filter_cutoff_hz: float | None = None  # [Hz] first-order torque low-pass; None = off
     joint_coulomb: str | tuple[float, float, float, float] = "off"  # preset name or 4 values

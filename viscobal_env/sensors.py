@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.model import BipedModel, ModelTerms
 from viscobal_env.validation import check_nonnegative, check_positive
 
@@ -101,10 +102,10 @@ class SensorModel:
                 p.force_sigma_z,
                 p.force_sigma_y,
                 p.force_sigma_z,
-                p.force_sigma_y / 1e-3,
-                p.force_sigma_z / 1e-3,
-                p.force_sigma_y / 1e-3,
-                p.force_sigma_z / 1e-3,
+                p.force_sigma_y / CONTROL_PERIOD,
+                p.force_sigma_z / CONTROL_PERIOD,
+                p.force_sigma_y / CONTROL_PERIOD,
+                p.force_sigma_z / CONTROL_PERIOD,
             ]
         )
         self._force_quantum = np.array([p.force_quantum_y, p.force_quantum_z] * 2)
