@@ -342,6 +342,6 @@ def test_the_readme_env_snippet_runs_what_it_shows():
     code = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)  # noqa: S102 - the README's own example
-    assert scope["env"].unwrapped.factors["scenario"] == "soft-noisy"
+    assert scope["env"].unwrapped.factors.scenario == "soft-noisy"
     assert scope["env"].get_episode_lengths() == [6000, 6000]  # both evaluated episodes stood 6 s
-    assert scope["train_env"].unwrapped.factors["stiffness"] == 0.05
+    assert scope["train_env"].unwrapped.factors.stiffness == 0.05

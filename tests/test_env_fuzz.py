@@ -23,7 +23,8 @@ import pytest
 
 from agents.residual import VisoElasticBalanceResidualEnv
 from viscobal_env import env_kernels as ek
-from viscobal_env.biped_env import OPTION_KEYS, VisoElasticBalanceEnv
+from viscobal_env.biped_env import VisoElasticBalanceEnv
+from viscobal_env.randomization import OPTION_KEYS
 
 STEPS = 25  # control steps run after each accepted input
 # alpha = 100 is accepted with SimConfig's warning that 10 sub-steps are coarse for it

@@ -13,9 +13,8 @@ from gymnasium import spaces
 from viscobal_env import env_kernels as ek
 from viscobal_env import kernels as k
 from viscobal_env import validation
-from viscobal_env.config import CONTROL_PERIOD, COULOMB_PRESETS, SimConfig
+from viscobal_env.config import CONTROL_PERIOD, SimConfig
 from viscobal_env.episode import FallCriteria
-from viscobal_env.errors import ConfigError
 from viscobal_env.layout import (
     OBS_BASE_POSE,
     OBS_BASE_VEL,
@@ -31,7 +30,8 @@ from viscobal_env.layout import (
     TORQUE_LIMITS,
 )
 from viscobal_env.model import BipedModel
-from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ, SCENARIOS
+from viscobal_env.randomization import STUDY_COM_SPEED, EpisodeFactors, Randomization, check_options
+from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ
 from viscobal_env.sensors import NoiseParams, SensorModel
 from viscobal_env.sim import Simulator, study_initial_state
 
@@ -39,87 +39,9 @@ OBS_HIGH64 = OBS_HIGH.astype(np.float64)
 OBS_LOW64 = OBS_LOW.astype(np.float64)
 OBS_BOUNDS64 = np.stack([OBS_LOW64, OBS_HIGH64])
 DEFAULT_REWARD_WEIGHTS = {"alive": 1.0, "state": 1.0e4, "snap": 1.0e-6}
-OPTION_KEYS = (
-    "scenario", "stiffness", "damping_ratio", "friction", "noise", "noise_scale", "torque_filter", "coulomb",
-    "init_com_speed", "init_direction", "push",
-)  # fmt: skip
-_STUDY_COM_SPEED = 0.10896  # [m/s] lateral CoM speed of the study's initial state
-
-#: Bounds of every randomised factor, (low, high, unit): the constructor's ranges and the
-#: ``reset`` options of the same factor are checked against the same bounds.
-FACTOR_BOUNDS: dict[str, tuple[float, float, str]] = {
-    "stiffness": (1e-4, 100.0, "[-] (alpha, K = alpha 2e5 N/m)"),
-    "damping_ratio": (0.0, 10.0, "[-] (zeta, B = 2 zeta sqrt(K))"),
-    "friction": (0.0, 10.0, "[-] (Coulomb coefficient mu)"),
-    "noise_scale": (0.0, 100.0, "[-] (multiplier of the published sensor noise)"),
-    "init_com_speed": (0.0, 2.0, "[m/s]"),
-    "push_time": (0.0, 1e3, "[s]"),
-    "push_duration": (0.0, 10.0, "[s]"),
-    "push_force": (0.0, 1e4, "[N] (magnitude; the sign is drawn or given)"),
-}
 #: Bounds of each reward weight (a finite weight keeps the reward finite on the bounded state).
 REWARD_WEIGHT_BOUNDS = (0.0, 1e12)
-#: The factors a scenario fixes (``scenario=`` or ``options={"scenario": ...}``).
-SCENARIO_FACTORS = ("stiffness", "noise", "torque_filter", "coulomb")
 GIVE_UP_REASON = "policy-failed: the policy returned an all-NaN action (its signal that it cannot act)"
-
-
-def _factor_range(name: str, value, *, positive: bool = False) -> tuple[float, float]:
-    low, high, unit = FACTOR_BOUNDS[name]
-    return validation.real_range(f"{name}_range", value, unit, low, high, positive=positive)
-
-
-def _factor(name: str, value, *, positive: bool = False) -> float:
-    low, high, unit = FACTOR_BOUNDS[name]
-    v = validation.real(f"option {name}", value, unit, low, high)
-    if positive and v <= 0.0:
-        raise ConfigError(f"option {name} must be a finite number in ({low:g}, {high:g}] {unit}, got {value!r}")
-    return v
-
-
-def check_push(value) -> dict[str, float] | None:
-    """A push option: None, or {"time" [s], "duration" [s], "force" [N, signed]} within ``FACTOR_BOUNDS``."""
-    if value is None:
-        return None
-    keys = ("time", "duration", "force")
-    if not isinstance(value, Mapping) or set(value) != set(keys):
-        raise ConfigError(
-            f"option push must be None or a dict with keys time [s], duration [s], force [N], got {value!r}"
-        )
-    push = {}
-    for key in keys:
-        low, high, unit = FACTOR_BOUNDS[f"push_{key}"]
-        push[key] = validation.real(f"option push[{key!r}]", value[key], unit, -high if key == "force" else low, high)
-    return push
-
-
-def check_options(options) -> dict[str, Any]:
-    """Validate ``reset(options=...)``: known keys, typed and bounded like the constructor's ranges.
-
-    Returns the options with numbers as floats, flags as bools and the scenario as its record.
-
-    Raises:
-        ConfigError: ``options`` is not a dict, a key is unknown, or a value has the wrong type or
-            lies outside ``FACTOR_BOUNDS`` (the message names the option, the range and the unit).
-    """
-    opts = validation.mapping("reset options", options, OPTION_KEYS)
-    out: dict[str, Any] = {}
-    for key, value in opts.items():
-        if key == "scenario":
-            out[key] = SCENARIOS[validation.choice("option scenario", value, SCENARIOS)]
-        elif key in ("noise", "torque_filter"):
-            out[key] = validation.flag(f"option {key}", value)
-        elif key == "coulomb":
-            out[key] = validation.choice("option coulomb", value, COULOMB_PRESETS)
-        elif key == "init_direction":
-            if not validation.is_real(value) or value not in (-1, 1):
-                raise ConfigError(f"option init_direction must be +1 or -1, got {value!r}")
-            out[key] = int(value)
-        elif key == "push":
-            out[key] = check_push(value)
-        else:
-            out[key] = _factor(key, value, positive=key == "stiffness")
-    return out
 
 
 def as_action(action, size: int = 4) -> np.ndarray:
@@ -226,9 +148,11 @@ class VisoElasticBalanceEnv(gym.Env):
     that ``evaluate_policy``, vector envs and rl-zoo3, which reset without options, evaluate
     it; it cannot be combined with ``stiffness_range``, ``noise_probability``,
     ``torque_filter`` or ``coulomb``). Every range is a (min, max) pair within the bounds of
-    ``FACTOR_BOUNDS``, the same bounds as the ``reset`` option of that factor; flags must be
-    bools and numbers real (NumPy scalars included); anything else raises ``ValueError`` naming
-    the argument, its range and unit, and the value given.
+    ``viscobal_env.randomization.FACTOR_BOUNDS``, the same bounds as the ``reset`` option of
+    that factor; flags must be bools and numbers real (NumPy scalars included); anything else
+    raises ``ValueError`` naming the argument, its range and unit, and the value given. The
+    ranges become a ``Randomization`` (``env.randomization``); each episode's draw is an
+    ``EpisodeFactors`` (``env.factors``).
     ``reset(options=...)`` fixes any factor: ``scenario`` (a name of
     ``viscobal_env.scenarios.SCENARIOS``, e.g. "soft-noisy"), ``stiffness``,
     ``damping_ratio``, ``friction``, ``noise`` (bool), ``noise_scale``, ``torque_filter``
@@ -261,7 +185,7 @@ class VisoElasticBalanceEnv(gym.Env):
         noise_scale_range=(1.0, 1.0),
         torque_filter: bool = False,
         coulomb: str = "off",
-        init_com_speed_range=(_STUDY_COM_SPEED, _STUDY_COM_SPEED),
+        init_com_speed_range=(STUDY_COM_SPEED, STUDY_COM_SPEED),
         random_direction: bool = False,
         push_probability: float = 0.0,
         push_time_range=(0.5, 3.0),
@@ -272,45 +196,21 @@ class VisoElasticBalanceEnv(gym.Env):
         frame_skip: int = 20,
         scenario: str | None = None,
     ) -> None:
-        self.stiffness_range = _factor_range("stiffness", stiffness_range, positive=True)
-        self.damping_ratio_range = _factor_range("damping_ratio", damping_ratio_range)
-        self.friction_range = _factor_range("friction", friction_range)
-        self.noise_scale_range = _factor_range("noise_scale", noise_scale_range)
-        self.init_com_speed_range = _factor_range("init_com_speed", init_com_speed_range)
-        self.push_time_range = _factor_range("push_time", push_time_range)
-        self.push_duration_range = _factor_range("push_duration", push_duration_range)
-        self.push_force_range = _factor_range("push_force", push_force_range)
-        noise_probability = validation.probability("noise_probability", noise_probability)
-        push_probability = validation.probability("push_probability", push_probability)
-        torque_filter = validation.flag("torque_filter", torque_filter)
-        random_direction = validation.flag("random_direction", random_direction)
-        coulomb = validation.choice("coulomb", coulomb, COULOMB_PRESETS)
+        self.randomization = Randomization(
+            stiffness_range=stiffness_range, damping_ratio_range=damping_ratio_range, friction_range=friction_range,
+            noise_probability=noise_probability, noise_scale_range=noise_scale_range, torque_filter=torque_filter,
+            coulomb=coulomb, init_com_speed_range=init_com_speed_range, random_direction=random_direction,
+            push_probability=push_probability, push_time_range=push_time_range,
+            push_duration_range=push_duration_range, push_force_range=push_force_range, scenario=scenario,
+        )  # fmt: skip
         frame_skip = validation.integer("frame_skip (control steps per rendered frame)", frame_skip, 1)
         if render_mode is not None:
             validation.choice("render_mode", render_mode, self.metadata["render_modes"])
-        self.scenario = None if scenario is None else validation.choice("scenario", scenario, SCENARIOS)
-        if self.scenario is not None:
-            given = {
-                "stiffness_range": self.stiffness_range != (0.01, 1.0),
-                "noise_probability": noise_probability != 0.0,
-                "torque_filter": torque_filter,
-                "coulomb": coulomb != "off",
-            }
-            clash = [name for name, differs in given.items() if differs]
-            if clash:
-                raise ConfigError(
-                    f"scenario={scenario!r} fixes {', '.join(SCENARIO_FACTORS)}; do not also pass {clash}"
-                )
         low, high = REWARD_WEIGHT_BOUNDS
         weights = dict(DEFAULT_REWARD_WEIGHTS)
         for key, value in validation.mapping("reward_weights", reward_weights, DEFAULT_REWARD_WEIGHTS).items():
             weights[key] = validation.real(f"reward_weights[{key!r}]", value, "[per step]", low, high)
         self.reward_weights = weights
-        self.noise_probability = float(noise_probability)
-        self.push_probability = float(push_probability)
-        self.torque_filter = bool(torque_filter)
-        self.coulomb = coulomb
-        self.random_direction = bool(random_direction)
         self.render_mode = render_mode
         self.frame_skip = frame_skip
         self.control_period = CONTROL_PERIOD
@@ -326,59 +226,21 @@ class VisoElasticBalanceEnv(gym.Env):
         self._sensors: SensorModel | None = None
         self._renderer = None
         self._human_fig = None
-        self.factors: dict[str, Any] = {}
+        self.factors: EpisodeFactors | None = None
         self._obs64 = np.zeros(OBS_SIZE)
         self._work = np.zeros(ek.ENV_WORK_SIZE)  # CoM reference, previous jerk, push wrench, scalars
         self._terms = np.zeros(ek.ENV_OUT_SIZE)
 
     # ---- episode --------------------------------------------------------------------------------
-    def _draw_factors(self, options: dict[str, Any]) -> dict[str, Any]:
-        """This episode's factors: drawn from the constructor's ranges, then fixed by options.
-
-        The scenario (``options["scenario"]``, else the constructor's) fixes its factors, then
-        the other options fix theirs.
-
-        ``options`` is already checked (``check_options``); the draws happen in a fixed order
-        whatever the options, so a seed gives the same draws with and without them.
-        """
-        rng = self.np_random
-        f: dict[str, Any] = {}
-        lo, hi = np.log(self.stiffness_range)
-        f["stiffness"] = float(np.exp(rng.uniform(lo, hi)))
-        f["damping_ratio"] = float(rng.uniform(*self.damping_ratio_range))
-        f["friction"] = float(rng.uniform(*self.friction_range))
-        f["noise"] = bool(rng.uniform() < self.noise_probability)
-        f["noise_scale"] = float(rng.uniform(*self.noise_scale_range))
-        f["torque_filter"] = self.torque_filter
-        f["coulomb"] = self.coulomb
-        f["init_com_speed"] = float(rng.uniform(*self.init_com_speed_range))
-        f["init_direction"] = int(rng.choice([-1, 1])) if self.random_direction else 1
-        push = None
-        if rng.uniform() < self.push_probability:
-            push = {
-                "time": float(rng.uniform(*self.push_time_range)),
-                "duration": float(rng.uniform(*self.push_duration_range)),
-                "force": float(rng.uniform(*self.push_force_range) * rng.choice([-1.0, 1.0])),
-            }
-        f["push"] = push
-        sc = options.get("scenario", SCENARIOS[self.scenario] if self.scenario is not None else None)
-        if sc is not None:
-            f.update(
-                stiffness=sc.alpha, noise=sc.noisy, torque_filter=sc.noisy, coulomb="published" if sc.coulomb else "off"
-            )
-            f["scenario"] = sc.name
-        f.update((key, value) for key, value in options.items() if key != "scenario")
-        return f
-
-    def _simulator(self, f: dict[str, Any]) -> Simulator:
-        key = (f["stiffness"], f["damping_ratio"], f["friction"], f["torque_filter"], f["coulomb"])
+    def _simulator(self, f: EpisodeFactors) -> Simulator:
+        key = (f.stiffness, f.damping_ratio, f.friction, f.torque_filter, f.coulomb)
         if key != self._sim_key:
             config = SimConfig(
-                stiffness_multiplier=f["stiffness"],
-                damping_ratio=f["damping_ratio"],
-                friction_coefficient=f["friction"],
-                torque_filter_cutoff_hz=NOISY_TORQUE_FILTER_HZ if f["torque_filter"] else None,
-                joint_coulomb=f["coulomb"],
+                stiffness_multiplier=f.stiffness,
+                damping_ratio=f.damping_ratio,
+                friction_coefficient=f.friction,
+                torque_filter_cutoff_hz=NOISY_TORQUE_FILTER_HZ if f.torque_filter else None,
+                joint_coulomb=f.coulomb,
             )
             self._sim = Simulator(config, self.model)
             self._sim_key = key
@@ -388,15 +250,15 @@ class VisoElasticBalanceEnv(gym.Env):
         """Start an episode; ``options`` may fix any randomised factor (class docstring)."""
         super().reset(seed=seed)
         self._ended = True  # until this reset succeeds: a rejected reset leaves no episode to step
-        f = self._draw_factors(check_options(options))
+        f = self.randomization.draw(self.np_random, check_options(options))
         self.factors = f
         sim = self._simulator(f)
         q0, v0 = study_initial_state(self.model, sim.config)
         study_speed = float(self.model.terms(q0, v0).com_vel[0])
-        v0 = v0 * (f["init_com_speed"] / study_speed) * f["init_direction"]
+        v0 = v0 * (f.init_com_speed / study_speed) * f.init_direction
         sim.reset(q0, v0)
         self._sensors = (
-            SensorModel(NoiseParams(scale=f["noise_scale"]), self.model, sim.config.stiffness) if f["noise"] else None
+            SensorModel(NoiseParams(scale=f.noise_scale), self.model, sim.config.stiffness) if f.noise else None
         )
         self._steps = 0
         self._com_ref = sim.terms.com.copy()
@@ -425,7 +287,7 @@ class VisoElasticBalanceEnv(gym.Env):
             raise RuntimeError("call reset() before step() (and after an episode ended)")
         action = as_action(action)
         sim = self._sim
-        push = self.factors["push"]
+        push = self.factors.push
         work = self._work
         work[ek.W_WRENCH] = 0.0
         if push is not None and push["time"] <= sim.time < push["time"] + push["duration"]:
@@ -560,7 +422,7 @@ class VisoElasticBalanceEnv(gym.Env):
             sim.config.friction_coefficient, self.control_period, self._obs64, OBS_LOW64, OBS_HIGH64, terms,
         )  # fmt: skip
         terms[ek.E_SNAP_Y : ek.E_SNAP_SQ + 1] = 0.0  # no step yet
-        return {"factors": dict(self.factors), **self._state_info(terms)}
+        return {"factors": self.factors.as_dict(), **self._state_info(terms)}
 
     # ---- rendering ------------------------------------------------------------------------------
     def render(self):
