@@ -83,10 +83,9 @@ SIM_PARAMS_SIZE = 23
 
 # ---- per-control-step report --------------------------------------------------------------------
 R_COM, R_VCOM, R_ACOM, R_JCOM, R_SCOM = 0, 2, 4, 6, 8  # (y, z) each
-R_DDF = 10  # (4,) finite-difference force second derivative [N/s^2]
-R_L, R_DL, R_DDL = 14, 15, 16  # angular momentum and its two derivatives from forces
-R_SUBSTEPS = 17  # sub-steps completed (= n_substeps unless diverged)
-REPORT_SIZE = 18
+R_L = 10  # centroidal angular momentum at the end of the step [kg m^2/s]
+R_SUBSTEPS = 11  # sub-steps completed (= n_substeps unless diverged)
+REPORT_SIZE = 12
 
 # ---- status codes -------------------------------------------------------------------------------
 STATUS_OK = 0
@@ -474,8 +473,6 @@ def control_step(p, sp, x, terms):
     af0z = (f[1] + f[3]) / mtot - g
     j0y = (df[0] + df[2]) / mtot
     j0z = (df[1] + df[3]) / mtot
-    for i in range(4):
-        report[R_DDF + i] = df[i]
 
     gen = scratch[0:7]
     rhs = scratch[7:14]
@@ -564,40 +561,9 @@ def control_step(p, sp, x, terms):
     report[R_JCOM + 1] = ((f[1] + f[3]) / mtot - g - af0z) / span
     report[R_SCOM] = ((df[0] + df[2]) / mtot - j0y) / span
     report[R_SCOM + 1] = ((df[1] + df[3]) / mtot - j0z) / span
-    for i in range(4):
-        report[R_DDF + i] = (df[i] - report[R_DDF + i]) / span
-    centroidal_force_terms(terms, f, df, report)
+    report[R_L] = terms[OFF_L]
     report[R_SUBSTEPS] = done
     return status
-
-
-@kernel
-def centroidal_force_terms(terms, f, df, report):
-    """Angular momentum L (kinematic) and L', L'' from the contact forces, about the CoM.
-
-    With p_i the foot positions::
-
-        L'  = sum_i (p_i - c) x f_i
-        L'' = sum_i (p_i' - c') x f_i + (p_i - c) x f_i'
-    """
-    cy = terms[OFF_COM]
-    cz = terms[OFF_COM + 1]
-    vy = terms[OFF_VCOM]
-    vz = terms[OFF_VCOM + 1]
-    dl = 0.0
-    ddl = 0.0
-    for i in range(2):
-        ry = terms[OFF_PF + 2 * i] - cy
-        rz = terms[OFF_PF + 2 * i + 1] - cz
-        wy = terms[OFF_VF + 2 * i] - vy
-        wz = terms[OFF_VF + 2 * i + 1] - vz
-        fy = f[2 * i]
-        fz = f[2 * i + 1]
-        dl += ry * fz - rz * fy
-        ddl += wy * fz - wz * fy + ry * df[2 * i + 1] - rz * df[2 * i]
-    report[R_L] = terms[OFF_L]
-    report[R_DL] = dl
-    report[R_DDL] = ddl
 
 
 @kernel

@@ -169,7 +169,7 @@ class Simulator:
         self._report[k.R_COM : k.R_COM + 2] = self.terms.com
         self._report[k.R_VCOM : k.R_VCOM + 2] = self.terms.com_vel
         self._report[k.R_ACOM : k.R_ACOM + 2] = self.contact_com_acceleration()
-        k.centroidal_force_terms(self.terms.buffer, self._f, self._df, self._report)
+        self._report[k.R_L] = self.terms.ang_mom
         self.time = 0.0
         self.steps = 0
         self.diverged = False
