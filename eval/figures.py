@@ -15,8 +15,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from eval.analysis import Point, pareto_optimal  # noqa: E402
 from eval.grid import FIGURE6_CELLS, FIGURE8_CELL, RunSpec  # noqa: E402
-from eval.metrics import snap_from_jerk  # noqa: E402
 from eval.runner import cache_path, read_run  # noqa: E402
+from viscobal_env.costs import snap_from_jerk  # noqa: E402
 
 MARKERS = {"tsid-rigid": "s", "adm-ctrl": "o", "tsid-adm": "*", "tsid-flex-k": "v"}
 LABELS = {"tsid-rigid": "TSID-Rigid", "adm-ctrl": "Adm-Ctrl", "tsid-adm": "TSID-Adm", "tsid-flex-k": "TSID-Flex-K"}

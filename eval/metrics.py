@@ -1,6 +1,7 @@
 """The paper's scores of one run (docs/model.md §6.3, 6.4), from the noise-free 1 kHz log.
 
-With samples i = 0 .. N-1 taken at the start of each control step (T = N dt), the CoM
+The costs are defined in ``viscobal_env.costs`` (shared with the Gym env). With samples
+i = 0 .. N-1 taken at the start of each control step (T = N dt), the CoM
 reference c* and the logged CoM jerk j_i (the simulator's force-based finite difference):
 
     snap_i       = (j_{i+1} - j_i) / dt   for i < N - 1,   u_{N-1} = 0
@@ -20,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from viscobal_env.costs import snap_cost, state_cost
+
 #: State cost beyond which the published Figure 6 drops a point [m].
 UNSTABLE_STATE_COST = 0.07
 
@@ -33,25 +36,6 @@ class RunScores:
     peak_jerk: float  # [m/s^3]
     stable: bool
     reason: str  # why the run is unstable ("" when stable)
-
-
-def snap_from_jerk(jerk: np.ndarray, dt: float) -> np.ndarray:
-    """Forward-difference snap of the logged jerk, zero at the last sample, shape like ``jerk``."""
-    snap = np.zeros_like(jerk)
-    snap[:-1] = np.diff(jerk, axis=0) / dt
-    return snap
-
-
-def state_cost(com: np.ndarray, com_ref: np.ndarray, dt: float) -> float:
-    """RMS over time of |c - c*| [m]; ``com`` has shape (N, 2)."""
-    err = com - np.asarray(com_ref)[None, :]
-    return float(np.sqrt(np.sum(dt * np.sum(err**2, axis=1)) / (len(com) * dt)))
-
-
-def snap_cost(jerk: np.ndarray, dt: float) -> float:
-    """RMS over time of the finite-difference snap norm [m/s^4]; ``jerk`` has shape (N, 2)."""
-    snap = snap_from_jerk(jerk, dt)
-    return float(np.sqrt(np.sum(dt * np.sum(snap**2, axis=1)) / (len(jerk) * dt)))
 
 
 def score_run(

@@ -345,3 +345,20 @@ def test_the_readme_env_snippet_runs_what_it_shows():
     assert scope["env"].unwrapped.factors.scenario == "soft-noisy"
     assert scope["env"].get_episode_lengths() == [6000, 6000]  # both evaluated episodes stood 6 s
     assert scope["train_env"].unwrapped.factors.stiffness == 0.05
+
+
+def test_the_running_costs_equal_the_costs_of_the_whole_log():
+    from viscobal_env.costs import snap_cost, state_cost
+
+    env = gym.make("VisoElasticBalance-v0", scenario="soft")
+    policy = ControllerPolicy("tsid-adm", 2)
+    obs, info = env.reset(seed=0)
+    com, jerk = [info["com"]], [info["com_jerk"]]
+    for i in range(400):
+        obs, _, terminated, truncated, info = env.step(policy.predict(obs, episode_start=np.array([i == 0]))[0])
+        com.append(info["com"])
+        jerk.append(info["com_jerk"])
+    samples = np.array(com[:-1]), np.array(jerk[:-1])  # the starts of the 400 steps
+    # the same sums, accumulated step by step vs pairwise in numpy: a few ulps per term
+    assert info["episode_state_cost"] == pytest.approx(state_cost(samples[0], info["com_ref"], 1e-3), rel=1e-12)
+    assert info["episode_snap_cost"] == pytest.approx(snap_cost(samples[1], 1e-3), rel=1e-12)

@@ -14,6 +14,7 @@ from viscobal_env import env_kernels as ek
 from viscobal_env import kernels as k
 from viscobal_env import validation
 from viscobal_env.config import CONTROL_PERIOD, SimConfig
+from viscobal_env.costs import RunningCosts
 from viscobal_env.episode import FallCriteria
 from viscobal_env.layout import (
     OBS_BASE_POSE,
@@ -120,8 +121,8 @@ class VisoElasticBalanceEnv(gym.Env):
     step at 1000 m/s^4). Each term is in ``info["reward_alive" | "reward_state" |
     "reward_snap"]`` and they sum to the reward. Every step's ``info`` also carries
     ``episode_state_cost`` [m] and ``episode_snap_cost`` [m/s^4], the paper's RMS costs of the
-    episode so far (``eval.metrics``: samples at the start of each control step), so the info of
-    the last step, whether terminated or truncated, holds the episode's costs.
+    episode so far (``viscobal_env.costs``: samples at the start of each control step), so the
+    info of the last step, whether terminated or truncated, holds the episode's costs.
 
     ## Starting State
     The study's start (docs/model.md §2.7) on ground of the drawn stiffness; the initial
@@ -230,6 +231,7 @@ class VisoElasticBalanceEnv(gym.Env):
         self._obs64 = np.zeros(OBS_SIZE)
         self._work = np.zeros(ek.ENV_WORK_SIZE)  # CoM reference, previous jerk, push wrench, scalars
         self._terms = np.zeros(ek.ENV_OUT_SIZE)
+        self._costs = RunningCosts()
 
     # ---- episode --------------------------------------------------------------------------------
     def _simulator(self, f: EpisodeFactors) -> Simulator:
@@ -270,9 +272,8 @@ class VisoElasticBalanceEnv(gym.Env):
         work[ek.W_LOG10_ALPHA] = math.log10(sim.config.stiffness_multiplier)
         work[ek.W_MU] = sim.config.friction_coefficient
         work[ek.W_DT] = self.control_period
-        self._state_sq_sum = 0.0  # sum over samples 0..n-1 of |c_i - c*|^2 [m^2]
-        self._snap_sq_sum = 0.0  # sum over samples 0..n-2 of |snap_i|^2 (the last snap counts 0)
-        self._last_snap_sq = 0.0
+        self._costs.reset()
+        self._last_snap_sq = 0.0  # |snap|^2 of the newest sample, added with the next one
         self._ended = False
         obs = self._get_obs()
         self._last_obs = obs
@@ -306,8 +307,7 @@ class VisoElasticBalanceEnv(gym.Env):
         obs = self._obs64.astype(np.float32) if self._sensors is None else self._get_obs()
         self._last_obs = obs
         state_sq, snap_sq = terms[ek.E_STATE_SQ], terms[ek.E_SNAP_SQ]
-        self._state_sq_sum += state_sq
-        self._snap_sq_sum += self._last_snap_sq
+        self._costs.add(state_sq, self._last_snap_sq)
         self._last_snap_sq = snap_sq
         w = self.reward_weights
         r_state, r_snap = -w["state"] * state_sq, -w["snap"] * snap_sq
@@ -328,8 +328,8 @@ class VisoElasticBalanceEnv(gym.Env):
             diverged=not ok,
             fell=ok and terminated,
             termination_reason=why,
-            episode_state_cost=math.sqrt(self._state_sq_sum / n),
-            episode_snap_cost=math.sqrt(self._snap_sq_sum / n),
+            episode_state_cost=self._costs.state_cost,
+            episode_snap_cost=self._costs.snap_cost,
             episode_steps=n,
         )
         if terminated:
@@ -356,8 +356,8 @@ class VisoElasticBalanceEnv(gym.Env):
             diverged=False,
             fell=False,
             termination_reason=GIVE_UP_REASON,
-            episode_state_cost=math.sqrt(self._state_sq_sum / n) if n else 0.0,
-            episode_snap_cost=math.sqrt(self._snap_sq_sum / n) if n else 0.0,
+            episode_state_cost=self._costs.state_cost,
+            episode_snap_cost=self._costs.snap_cost,
             episode_steps=n,
         )
         return self._last_obs.copy(), 0.0, True, False, info
