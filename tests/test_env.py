@@ -103,7 +103,7 @@ def test_reward_is_the_sum_of_its_terms_and_info_is_complete():
     env.reset(seed=0)
     _, reward, _, _, info = env.step(np.zeros(4, dtype=np.float32))
     terms = {k: v for k, v in info.items() if k.startswith("reward_")}
-    assert set(terms) == {"reward_alive", "reward_state", "reward_snap"}
+    assert set(terms) == {"reward_alive", "reward_state", "reward_snap", "reward_fall"}
     assert reward == pytest.approx(sum(terms.values()), abs=1e-12)
     for key in (
         "com",
@@ -308,7 +308,7 @@ def test_base_controller_failure_ends_the_residual_episode_with_a_reason(monkeyp
     env = gym.make("VisoElasticBalanceResidual-v0", base_controller=_FAILING_BASE)
     _fail_after(env.unwrapped.inner.base, 30, monkeypatch)
     terminated, reward, info = _run_to_end(env, lambda obs: np.zeros(4))
-    assert terminated and reward == 0.0 and info["episode_steps"] == 29
+    assert terminated and reward == -100.0 and info["episode_steps"] == 29  # the fall penalty
     assert info["termination_reason"] == (
         "controller-failed: base controller tsid-flex-k failed at t = 0.029 s: "
         "QP solve failed with status 'primal infeasible' after 12 iterations: injected"
@@ -362,3 +362,75 @@ def test_the_running_costs_equal_the_costs_of_the_whole_log():
     # the same sums, accumulated step by step vs pairwise in numpy: a few ulps per term
     assert info["episode_state_cost"] == pytest.approx(state_cost(samples[0], info["com_ref"], 1e-3), rel=1e-12)
     assert info["episode_snap_cost"] == pytest.approx(snap_cost(samples[1], 1e-3), rel=1e-12)
+
+
+def _run_zero_action(**kwargs):
+    env = gym.make("VisoElasticBalance-v0", **kwargs)
+    env.reset(seed=0)
+    rewards = []
+    while True:
+        _, reward, terminated, truncated, info = env.step(np.zeros(4))
+        rewards.append(reward)
+        if terminated or truncated:
+            return rewards, info, terminated
+
+
+def test_the_bounded_reward_pays_alive_steps_and_penalises_the_fall():
+    rewards, info, terminated = _run_zero_action(scenario="soft")  # raw torques: the knees collapse
+    assert terminated and info["reward_fall"] == -100.0 and rewards[-1] < -99.0
+    assert all(0.5 <= r <= 1.0 for r in rewards[:-1])
+    quadratic, _, _ = _run_zero_action(scenario="soft", reward="quadratic")
+    assert len(quadratic) == len(rewards)  # same dynamics, same fall
+    assert min(quadratic) < -1e4 and quadratic[-1] > -1e3  # snap-dominated, unbounded below; no fall term
+
+
+def test_offset_and_target_actions_stand_where_raw_torques_collapse():
+    raw, _, _ = _run_zero_action(scenario="stiff")
+    offset, _, _ = _run_zero_action(scenario="stiff", action_mode="torque_offset")
+    targets, info, terminated = _run_zero_action(scenario="stiff", action_mode="joint_targets")
+    assert len(raw) < 300 and len(offset) > 3 * len(raw)  # gravity support at a = 0
+    assert not terminated and info["episode_steps"] == 6000  # the joint PD stands on stiff ground
+
+
+def test_a_policy_period_repeats_the_action_bit_for_bit():
+    fine = gym.make("VisoElasticBalance-v0", scenario="medium", action_mode="torque_offset")
+    coarse = gym.make("VisoElasticBalance-v0", scenario="medium", action_mode="torque_offset", policy_period=20)
+    fine.reset(seed=0)
+    coarse.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for decision in range(10):
+        action = rng.uniform(-0.3, 0.3, 4)
+        total = 0.0
+        for _ in range(20):
+            obs_fine, reward, *_ = fine.step(action)
+            total += reward
+        obs_coarse, reward_coarse, _, _, info = coarse.step(action)
+        np.testing.assert_array_equal(obs_fine, obs_coarse)
+        assert reward_coarse == pytest.approx(total, rel=1e-12)
+        assert info["episode_steps"] == 20 * (decision + 1)
+
+
+def test_a_policy_period_truncates_after_six_simulated_seconds():
+    env = gym.make("VisoElasticBalance-v0", scenario="stiff", action_mode="joint_targets", policy_period=25)
+    env.reset(seed=0)
+    decisions = 0
+    while True:
+        *_, terminated, truncated, info = env.step(np.zeros(4))
+        decisions += 1
+        if terminated or truncated:
+            break
+    assert truncated and not terminated and decisions == 240 and info["episode_steps"] == 6000
+
+
+def test_smoothing_lowers_the_snap_of_random_actions():
+    snaps = {}
+    for smoothing in ("none", "lowpass", "rate"):
+        env = gym.make(
+            "VisoElasticBalance-v0", scenario="stiff", action_mode="joint_targets", action_smoothing=smoothing
+        )
+        env.reset(seed=0)
+        rng = np.random.default_rng(0)
+        for _ in range(300):
+            *_, info = env.step(rng.uniform(-1.0, 1.0, 4))
+        snaps[smoothing] = info["episode_snap_cost"]
+    assert snaps["lowpass"] < 0.5 * snaps["none"] and snaps["rate"] < 0.5 * snaps["none"], snaps

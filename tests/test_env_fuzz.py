@@ -43,6 +43,8 @@ CONSTRUCTOR_ARGS = [
     "stiffness_range", "damping_ratio_range", "friction_range", "noise_probability", "noise_scale_range",
     "torque_filter", "coulomb", "init_com_speed_range", "random_direction", "push_probability", "push_time_range",
     "push_duration_range", "push_force_range", "reward_weights", "render_mode", "frame_skip", "scenario",
+    "reward", "reward_widths", "action_mode", "action_scale", "target_range", "action_smoothing", "smoothing_hz",
+    "rate_limit", "policy_period", "episode_duration",
 ]  # fmt: skip
 #: Constructor values worth trying beyond HOSTILE: the bounds of each range.
 CONSTRUCTOR_EXTRAS = {
@@ -59,6 +61,16 @@ CONSTRUCTOR_EXTRAS = {
     "scenario": ["stiff-noisy", "soft", "medium-noisy-no-coulomb"],
     "reward_weights": [{"alive": 1e12, "state": 1e12, "snap": 1e12}, {"snap": 0.0}],
     "coulomb": ["published", "intended"],
+    "reward": ["quadratic", "bounded"],
+    "reward_widths": [{"state": 1e-9, "snap": 1e12}],
+    "action_mode": ["torque_offset", "joint_targets"],
+    "action_scale": [1.0, 1e-6],
+    "target_range": [(1.0, 1.0, 1.0, 1.0)],
+    "action_smoothing": ["lowpass", "rate"],
+    "smoothing_hz": [1e3, 1e-3],
+    "rate_limit": [1e6],
+    "policy_period": [1000, 7],
+    "episode_duration": [1e-3, 0.01],
 }
 #: Option values worth trying beyond HOSTILE: the bounds and just past them.
 OPTION_EXTRAS = {
@@ -104,8 +116,8 @@ def _run_accepted(env, rng: np.random.Generator, options=None) -> None:
         obs, reward, terminated, truncated, info = env.step(rng.uniform(-1.0, 1.0, 4))
         assert env.observation_space.contains(obs), (obs, info["termination_reason"])
         assert math.isfinite(reward), info
-        if terminated:
-            assert info["termination_reason"], info
+        if terminated or truncated:
+            assert bool(info["termination_reason"]) == terminated, info
             with pytest.raises(RuntimeError, match="call reset"):
                 env.step(np.zeros(4))
             return
@@ -170,14 +182,14 @@ def test_hostile_actions_and_one_compiled_signature():
     for _ in range(400):
         action = _draw(rng, ACTIONS)
         try:
-            obs, reward, terminated, _, info = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
         except Exception as exc:  # noqa: BLE001 - the type is what is checked
             _check_rejection(exc, ["action"])
             outcomes["rejected"] += 1
             continue
         outcomes["accepted"] += 1
         assert env.observation_space.contains(obs) and math.isfinite(reward), info
-        if terminated:
+        if terminated or truncated:
             outcomes["episodes"] += 1
             env.reset(seed=int(rng.integers(2**31)))
     assert min(outcomes["accepted"], outcomes["rejected"]) >= 50, outcomes

@@ -13,6 +13,7 @@ from gymnasium import spaces
 from viscobal_env import env_kernels as ek
 from viscobal_env import kernels as k
 from viscobal_env import validation
+from viscobal_env.actions import DEFAULT_TARGET_RANGE, ActionMap
 from viscobal_env.config import CONTROL_PERIOD, SimConfig
 from viscobal_env.costs import RunningCosts
 from viscobal_env.episode import FallCriteria
@@ -32,6 +33,7 @@ from viscobal_env.layout import (
 )
 from viscobal_env.model import BipedModel
 from viscobal_env.randomization import STUDY_COM_SPEED, EpisodeFactors, Randomization, check_options
+from viscobal_env.rewards import Reward
 from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ
 from viscobal_env.sensors import NoiseParams, SensorModel
 from viscobal_env.sim import Simulator, study_initial_state
@@ -39,9 +41,6 @@ from viscobal_env.sim import Simulator, study_initial_state
 OBS_HIGH64 = OBS_HIGH.astype(np.float64)
 OBS_LOW64 = OBS_LOW.astype(np.float64)
 OBS_BOUNDS64 = np.stack([OBS_LOW64, OBS_HIGH64])
-DEFAULT_REWARD_WEIGHTS = {"alive": 1.0, "state": 1.0e4, "snap": 1.0e-6}
-#: Bounds of each reward weight (a finite weight keeps the reward finite on the bounded state).
-REWARD_WEIGHT_BOUNDS = (0.0, 1e12)
 GIVE_UP_REASON = "policy-failed: the policy returned an all-NaN action (its signal that it cannot act)"
 
 
@@ -76,17 +75,24 @@ class VisoElasticBalanceEnv(gym.Env):
     ## Description
     The robot of Flayols et al. (2021) -- planar base, two hip roll joints, two prismatic knees,
     point feet on linear springs with damping B = 2 zeta sqrt(K) -- starts on pre-loaded
-    springs with the study's lateral CoM push (about 0.11 m/s). The agent commands the 4 joint
-    torques every 1 ms (10 simulator sub-steps) and is rewarded for keeping the CoM at its
-    initial position with a smooth (low-snap) motion, the paper's two objectives.
+    springs with the study's lateral CoM push (about 0.11 m/s). The agent acts every
+    ``policy_period`` control steps of 1 ms (each 10 simulator sub-steps; default 1, the
+    paper's controllers' rate) and is rewarded for keeping the CoM at its initial position with a
+    smooth (low-snap) motion, the paper's two objectives.
 
     ## Action Space
-    ``Box(-1, 1, (4,), float32)``; torque = action * limit. Any real dtype is accepted (it is
-    converted to float64); out-of-range actions are clipped to [-1, 1] and flagged
-    (``info["action_clipped"]``). A wrongly shaped action or one of non-real entries (bool,
-    complex, strings, None) raises ``ValueError``/``TypeError``, as does an action with some
-    NaN or infinite entries. An all-NaN action is the policy's give-up signal: the episode
-    terminates there without stepping (reward 0, ``info["termination_reason"]`` starts with
+    ``Box(-1, 1, (4,), float32)``, held for the policy period while a 1 kHz inner loop turns it
+    into joint torques (``viscobal_env.actions``): ``action_mode="torque"`` (default) gives
+    torque = action * limit; ``"torque_offset"`` adds ``action_scale`` (0.1) * action * limit to
+    the static gravity-compensating torques, so a zero action stands; ``"joint_targets"``
+    tracks joint targets (reset posture + action * ``target_range``) with a stiff joint PD.
+    ``action_smoothing`` ("none", "lowpass" at ``smoothing_hz``, "rate" at ``rate_limit``)
+    filters the action at 1 kHz. Any real dtype is accepted (converted to float64); torque
+    commands past the limits are clipped and flagged (``info["action_clipped"]``). A wrongly
+    shaped action or one of non-real entries (bool, complex, strings, None) raises
+    ``ValueError``/``TypeError``, as does an action with some NaN or infinite entries. An
+    all-NaN action is the policy's give-up signal: the episode terminates there without
+    stepping (reward: minus the fall penalty, ``info["termination_reason"]`` starts with
     "policy-failed"); the controller policies send it when their QP fails.
 
     | index | joint | torque at +-1 |
@@ -112,14 +118,17 @@ class VisoElasticBalanceEnv(gym.Env):
     | 22 | log10_stiffness | log10 alpha of the nominal K = alpha 2e5 N/m | - |
 
     ## Rewards
-    Per control step, with c* the CoM at reset and s the CoM snap (finite difference of the
-    force-based CoM jerk, as the paper's snap cost)::
+    Per 1 ms control step, summed over the policy period, with c* the CoM at reset and s the CoM
+    snap (finite difference of the force-based CoM jerk, as the paper's snap cost); the default
+    ``reward="bounded"`` (``viscobal_env.rewards``)::
 
-        reward = w_alive - w_state |c - c*|^2 - w_snap |s|^2
+        r = 0.5 + 0.3 exp(-|c - c*|^2 / (5 mm)^2) + 0.2 exp(-|s|^2 / (200 m/s^4)^2)   in [0, 1]
 
-    defaults w_alive = 1, w_state = 1e4 / m^2 (1 per step at 1 cm), w_snap = 1e-6 s^8/m^2 (1 per
-    step at 1000 m/s^4). Each term is in ``info["reward_alive" | "reward_state" |
-    "reward_snap"]`` and they sum to the reward. Every step's ``info`` also carries
+    minus a fall penalty of 100 on the step that ends the episode early, so staying alive
+    always pays more than falling (``reward_weights`` alive/state/snap/fall, ``reward_widths``
+    state/snap). ``reward="quadratic"`` is the first v0 reward, 1 - 1e4 |c - c*|^2 - 1e-6 |s|^2.
+    The terms are in ``info["reward_alive" | "reward_state" | "reward_snap" | "reward_fall"]``
+    and sum to the reward. Every step's ``info`` also carries
     ``episode_state_cost`` [m] and ``episode_snap_cost`` [m/s^4], the paper's RMS costs of the
     episode so far (``viscobal_env.costs``: samples at the start of each control step), so the
     info of the last step, whether terminated or truncated, holds the episode's costs.
@@ -131,8 +140,9 @@ class VisoElasticBalanceEnv(gym.Env):
     ## Episode End
     Terminated on a fall (base tilt > 0.7 rad or CoM below 0.25 m), a true state outside the
     observation envelope, or a diverged simulation (``info["diverged"]``; the observation then holds the
-    last finite state); ``info["termination_reason"]`` says which. Truncated by the
-    registered time limit, 6000 steps = 6 s.
+    last finite state); ``info["termination_reason"]`` says which. Truncated after
+    ``episode_duration`` (6 s = 6000 control steps; the registered limit of 6000 env steps is
+    the same at ``policy_period`` 1 and never reached before it otherwise).
 
     ## Arguments
     ``stiffness_range`` (alpha, log-uniform, default (0.01, 1)), ``damping_ratio_range``
@@ -142,8 +152,11 @@ class VisoElasticBalanceEnv(gym.Env):
     ``coulomb`` ("off", "published", "intended"), ``init_com_speed_range`` (m/s, (0.109,
     0.109)), ``random_direction`` (random push sign, False), ``push_probability`` (0),
     ``push_time_range`` (s, (0.5, 3)), ``push_duration_range`` (s, (0.05, 0.2)),
-    ``push_force_range`` (N, (50, 200), random sign), ``reward_weights`` (dict, each weight in
-    [0, 1e12]), ``render_mode``, ``frame_skip`` (control steps per rendered frame, 20), and
+    ``push_force_range`` (N, (50, 200), random sign), ``reward``, ``reward_weights`` (dict, each
+    weight in [0, 1e12]), ``reward_widths``, ``action_mode``, ``action_scale``, ``target_range``,
+    ``action_smoothing``, ``smoothing_hz``, ``rate_limit``, ``policy_period`` (control steps
+    per action, 1), ``episode_duration`` (s, 6), ``render_mode``, ``frame_skip`` (control steps
+    per rendered frame, 20), and
     ``scenario`` (a name of ``viscobal_env.scenarios.SCENARIOS``: every episode runs that
     condition of the paper -- its stiffness, noise, torque filter and Coulomb friction -- so
     that ``evaluate_policy``, vector envs and rl-zoo3, which reset without options, evaluate
@@ -171,7 +184,10 @@ class VisoElasticBalanceEnv(gym.Env):
     ## Version History
     - v0: first release. Later within v0: the ``scenario`` argument; reset options bounded like
       the constructor's ranges; the all-NaN give-up action; a noisy observation outside the
-      envelope terminates the episode (it used to be returned).
+      envelope terminates the episode (it used to be returned). Then, for learning: the default
+      reward became the bounded one with a fall penalty (the first reward, unbounded below and
+      dominated by snap, is ``reward="quadratic"``); action modes, smoothing and the policy
+      period were added, their defaults reproducing the first release's dynamics.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -196,6 +212,16 @@ class VisoElasticBalanceEnv(gym.Env):
         render_mode: str | None = None,
         frame_skip: int = 20,
         scenario: str | None = None,
+        reward: str = "bounded",
+        reward_widths: Mapping[str, float] | None = None,
+        action_mode: str = "torque",
+        action_scale: float = 0.1,
+        target_range=DEFAULT_TARGET_RANGE,
+        action_smoothing: str = "none",
+        smoothing_hz: float = 20.0,
+        rate_limit: float = 20.0,
+        policy_period: int = 1,
+        episode_duration: float = 6.0,
     ) -> None:
         self.randomization = Randomization(
             stiffness_range=stiffness_range, damping_ratio_range=damping_ratio_range, friction_range=friction_range,
@@ -207,11 +233,15 @@ class VisoElasticBalanceEnv(gym.Env):
         frame_skip = validation.integer("frame_skip (control steps per rendered frame)", frame_skip, 1)
         if render_mode is not None:
             validation.choice("render_mode", render_mode, self.metadata["render_modes"])
-        low, high = REWARD_WEIGHT_BOUNDS
-        weights = dict(DEFAULT_REWARD_WEIGHTS)
-        for key, value in validation.mapping("reward_weights", reward_weights, DEFAULT_REWARD_WEIGHTS).items():
-            weights[key] = validation.real(f"reward_weights[{key!r}]", value, "[per step]", low, high)
-        self.reward_weights = weights
+        self.reward = Reward(reward, reward_weights, reward_widths)
+        self.reward_weights = self.reward.weights
+        self.actions = ActionMap(
+            action_mode, action_scale=action_scale, target_range=target_range, smoothing=action_smoothing,
+            smoothing_hz=smoothing_hz, rate_limit=rate_limit, dt=CONTROL_PERIOD,
+        )  # fmt: skip
+        self.policy_period = validation.integer("policy_period (control steps per action)", policy_period, 1, 1000)
+        duration = validation.real("episode_duration", episode_duration, "[s]", CONTROL_PERIOD, 3600.0)
+        self.episode_steps = int(round(duration / CONTROL_PERIOD))
         self.render_mode = render_mode
         self.frame_skip = frame_skip
         self.control_period = CONTROL_PERIOD
@@ -232,6 +262,8 @@ class VisoElasticBalanceEnv(gym.Env):
         self._work = np.zeros(ek.ENV_WORK_SIZE)  # CoM reference, previous jerk, push wrench, scalars
         self._terms = np.zeros(ek.ENV_OUT_SIZE)
         self._costs = RunningCosts()
+        self._joint_q = np.zeros(4)
+        self._joint_v = np.zeros(4)
 
     # ---- episode --------------------------------------------------------------------------------
     def _simulator(self, f: EpisodeFactors) -> Simulator:
@@ -274,6 +306,8 @@ class VisoElasticBalanceEnv(gym.Env):
         work[ek.W_DT] = self.control_period
         self._costs.reset()
         self._last_snap_sq = 0.0  # |snap|^2 of the newest sample, added with the next one
+        inertia = np.diag(self.model.terms(sim.q, np.zeros(7)).M)[3:]
+        self.actions.reset(sim.static_torques(), sim.q[4:], inertia)
         self._ended = False
         obs = self._get_obs()
         self._last_obs = obs
@@ -283,60 +317,80 @@ class VisoElasticBalanceEnv(gym.Env):
         return obs, info
 
     def step(self, action):
-        """Apply ``action`` (4 joint torques in [-1, 1]) for one 1 ms control step."""
+        """Hold ``action`` for ``policy_period`` control steps of 1 ms (class docstring)."""
         if self._sim is None or self._ended:
             raise RuntimeError("call reset() before step() (and after an episode ended)")
         action = as_action(action)
+        if not np.all(np.isfinite(action)):
+            if np.isnan(action).all():
+                return self._give_up()
+            raise ValueError(
+                f"action must be finite (4 numbers in [-1, 1]; all-NaN is the give-up signal), got {action.tolist()}"
+            )
+        reward = r_alive = r_state = r_snap = r_fall = 0.0
+        clipped = False
+        ok, why = True, ""
+        for _ in range(self.policy_period):
+            ok, why = self._control_step(action)
+            alive, state, snap = self.reward.terms(self._terms[ek.E_STATE_SQ], self._terms[ek.E_SNAP_SQ])
+            r_alive += alive
+            r_state += state
+            r_snap += snap
+            clipped |= self._terms[ek.E_CLIPPED] == 1.0
+            if why or self._steps >= self.episode_steps:
+                break
+        obs = self._obs64.astype(np.float32) if self._sensors is None else self._get_obs()
+        self._last_obs = obs
+        if not why and self._sensors is not None and not self.observation_space.contains(obs):
+            why = "the measured (noisy) observation left its envelope (observation_space bounds)"
+        terminated = bool(why)
+        if terminated:
+            r_fall = -self.reward.fall_penalty
+            self._ended = True
+        truncated = not terminated and self._steps >= self.episode_steps
+        reward = r_alive + r_state + r_snap + r_fall
+        info = self._state_info(self._terms)
+        info.update(
+            reward_alive=r_alive,
+            reward_state=r_state,
+            reward_snap=r_snap,
+            reward_fall=r_fall,
+            action_clipped=clipped,
+            diverged=not ok,
+            fell=ok and terminated,
+            termination_reason=why,
+            episode_state_cost=self._costs.state_cost,
+            episode_snap_cost=self._costs.snap_cost,
+            episode_steps=self._steps,
+        )
+        if truncated:
+            self._ended = True
+        return obs, reward, terminated, truncated, info
+
+    def _control_step(self, action: np.ndarray) -> tuple[bool, str]:
+        """One 1 ms step of the inner loop; returns (simulation ok, termination reason or "")."""
         sim = self._sim
         push = self.factors.push
         work = self._work
         work[ek.W_WRENCH] = 0.0
         if push is not None and push["time"] <= sim.time < push["time"] + push["duration"]:
             work[ek.W_WRENCH] = push["force"]
+        if self.actions.mode == "joint_targets":
+            self._joint_q[:] = sim.q[4:]
+            self._joint_v[:] = sim.v[3:]
+        command = self.actions.command(action, self._joint_q, self._joint_v)
         terms = self._terms
-        status = sim.advance(ek.env_control_step, action, self.torque_limits, work, self._obs64, OBS_BOUNDS64, terms)
-        if status < 0:
-            if np.isnan(action).all():
-                return self._give_up()
-            raise ValueError(
-                f"action must be finite (4 joint torques in [-1, 1]; all-NaN is the give-up signal), "
-                f"got {action.tolist()}"
-            )
+        status = sim.advance(ek.env_control_step, command, self.torque_limits, work, self._obs64, OBS_BOUNDS64, terms)
         ok = status == k.STATUS_OK
         self._steps += 1
-        obs = self._obs64.astype(np.float32) if self._sensors is None else self._get_obs()
-        self._last_obs = obs
-        state_sq, snap_sq = terms[ek.E_STATE_SQ], terms[ek.E_SNAP_SQ]
-        self._costs.add(state_sq, self._last_snap_sq)
-        self._last_snap_sq = snap_sq
-        w = self.reward_weights
-        r_state, r_snap = -w["state"] * state_sq, -w["snap"] * snap_sq
-        reward = w["alive"] + r_state + r_snap
+        self._costs.add(terms[ek.E_STATE_SQ], self._last_snap_sq)
+        self._last_snap_sq = terms[ek.E_SNAP_SQ]
         fall = self.fall
         normal = ok and terms[ek.E_TILT] <= fall.max_base_tilt and terms[ek.E_COM_Z] >= fall.min_com_height
         why = "" if normal and terms[ek.E_IN_BOUNDS] == 1.0 else self._termination_reason(ok, terms)
-        if not why and self._sensors is not None and not self.observation_space.contains(obs):
-            why = "the measured (noisy) observation left its envelope (observation_space bounds)"
-        terminated = bool(why)
-        n = self._steps
-        info = self._state_info(terms)
-        info.update(
-            reward_alive=w["alive"],
-            reward_state=r_state,
-            reward_snap=r_snap,
-            action_clipped=terms[ek.E_CLIPPED] == 1.0,
-            diverged=not ok,
-            fell=ok and terminated,
-            termination_reason=why,
-            episode_state_cost=self._costs.state_cost,
-            episode_snap_cost=self._costs.snap_cost,
-            episode_steps=n,
-        )
-        if terminated:
-            self._ended = True
         if self.render_mode == "human" and self._steps % self.frame_skip == 0:
             self.render()
-        return obs, reward, terminated, False, info
+        return ok, why
 
     def _give_up(self):
         """End the episode on the policy's give-up signal (an all-NaN action).
@@ -352,6 +406,7 @@ class VisoElasticBalanceEnv(gym.Env):
             reward_alive=0.0,
             reward_state=0.0,
             reward_snap=0.0,
+            reward_fall=-self.reward.fall_penalty,
             action_clipped=False,
             diverged=False,
             fell=False,
@@ -360,7 +415,7 @@ class VisoElasticBalanceEnv(gym.Env):
             episode_snap_cost=self._costs.snap_cost,
             episode_steps=n,
         )
-        return self._last_obs.copy(), 0.0, True, False, info
+        return self._last_obs.copy(), -self.reward.fall_penalty, True, False, info
 
     def _termination_reason(self, ok: bool, terms: np.ndarray) -> str:
         if not ok:

@@ -30,7 +30,12 @@ def check_finite(name: str, value: float, unit: str) -> None:
 
 def as_vector(name: str, value, size: int, unit: str) -> np.ndarray:
     """Return ``value`` as a finite float64 vector of shape ``(size,)`` or raise."""
-    arr = np.asarray(value, dtype=np.float64)
+    if isinstance(value, (str, bytes)):
+        raise DimensionError(f"{name} must be {size} numbers [{unit}], got {value!r}")
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name} must be {size} real numbers [{unit}], got {value!r} ({exc})") from None
     if arr.shape != (size,):
         raise DimensionError(f"{name} must have shape ({size},) [{unit}], got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
