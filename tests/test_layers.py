@@ -1,11 +1,11 @@
 """The layers point one way: a package imports only the layers below it (function-level imports too).
 
-    viscobal (command line, benchmarks)  ->  every layer
-    train   ->  agents, eval, viscobal_env
-    eval    ->  agents, controllers, viscobal_env
-    agents  ->  controllers, viscobal_env
-    controllers  ->  viscobal_env
-    viscobal_env ->  nothing of the project
+viscobal (command line, benchmarks)  ->  every layer
+train   ->  agents, eval, viscobal_env
+eval    ->  agents, controllers, viscobal_env
+agents  ->  controllers, viscobal_env
+controllers  ->  viscobal_env
+viscobal_env ->  nothing of the project
 """
 
 import ast
