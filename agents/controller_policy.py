@@ -29,7 +29,7 @@ import numpy as np
 
 from controllers.registry import check_controller_name, make_controller
 from viscobal_env.config import CONTROL_PERIOD
-from viscobal_env.errors import ControllerFailure
+from viscobal_env.errors import ConfigError, ControllerFailure
 from viscobal_env.layout import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
@@ -60,12 +60,30 @@ def measurement_from_observation(obs: np.ndarray, t: float) -> Measurement:
     )
 
 
+def _check_schedule(gain_index) -> tuple[tuple[float, int], ...]:
+    """``gain_index`` as a schedule ((alpha_max, index), ...); a plain index covers every alpha."""
+    if isinstance(gain_index, (int, np.integer)) and not isinstance(gain_index, bool):
+        return ((math.inf, int(gain_index)),)
+    expected = "an integer or ((alpha_max, gain_index), ...) with increasing alpha_max > 0"
+    try:
+        pairs = tuple((float(a), i) for a, i in gain_index)
+    except (TypeError, ValueError):
+        raise ConfigError(f"gain_index must be {expected}, got {gain_index!r}") from None
+    bounds = [a for a, _ in pairs]
+    ok = pairs and all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for _, i in pairs)
+    if not ok or any(a <= 0 for a in bounds) or bounds != sorted(set(bounds)):
+        raise ConfigError(f"gain_index must be {expected}, got {gain_index!r}")
+    return tuple((a, int(i)) for a, i in pairs)
+
+
 class ControllerPolicy:
     """One of the four controllers at a gain set, as an SB3-style policy.
 
     Args:
         controller: "tsid-rigid", "adm-ctrl", "tsid-adm" or "tsid-flex-k".
-        gain_index: the gain set (0 = largest w_u).
+        gain_index: the gain set (0 = largest w_u), or a schedule over the episode's nominal
+            stiffness: ((alpha_max_1, index_1), (alpha_max_2, index_2), ...), increasing
+            alpha_max, the first whose alpha_max exceeds alpha applying (the last covers the rest).
         estimator: "kinematic" (estimates = measurements, the noiseless study) or "ekf" (the
             momentum EKF, the noisy study); observations do not say whether the env is noisy,
             so choose the one matching the env's noise setting.
@@ -83,19 +101,28 @@ class ControllerPolicy:
         check_controller_name(controller)
         self.controller = controller
         self.gain_index = gain_index
+        self._schedule = _check_schedule(gain_index)
         self.estimator = estimator
         self.alpha = alpha
-        make_controller(controller, gain_index=gain_index, alpha=alpha or 1.0, estimator=estimator)  # validates
+        for index in {i for _, i in self._schedule}:  # validates every index the schedule can pick
+            make_controller(controller, gain_index=index, alpha=alpha or 1.0, estimator=estimator)
         self._controllers: list[Any] = []
         self._steps: list[int] = []
         self.failures: list[str | None] = []
         self._model = BipedModel()
 
+    def gain_for(self, alpha: float) -> int:
+        """The gain set used on ground of nominal stiffness ``alpha``."""
+        for alpha_max, index in self._schedule[:-1]:
+            if alpha < alpha_max:
+                return index
+        return self._schedule[-1][1]
+
     def config(self) -> dict[str, Any]:
         """A JSON-serialisable description (recorded by the residual env at reset)."""
         return {
             "controller": self.controller,
-            "gain_index": self.gain_index,
+            "gain_index": self.gain_index if isinstance(self.gain_index, int) else [list(p) for p in self._schedule],
             "estimator": self.estimator,
             "alpha": self.alpha,
         }
@@ -105,7 +132,7 @@ class ControllerPolicy:
             self.alpha if self.alpha is not None else float(10.0 ** obs[OBSERVATION_STRUCTURE["log10_stiffness"]][0])
         )
         ctrl = make_controller(
-            self.controller, gain_index=self.gain_index, alpha=alpha, model=self._model, estimator=self.estimator
+            self.controller, gain_index=self.gain_for(alpha), alpha=alpha, model=self._model, estimator=self.estimator
         )
         ctrl.reset(measurement_from_observation(obs, 0.0))
         self._controllers[i] = ctrl

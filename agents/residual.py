@@ -1,18 +1,36 @@
 """``VisoElasticBalanceResidual-v0``: learn a residual torque on top of a model-based controller.
 
-``ResidualControllerWrapper`` runs a base controller (default TSID-Adm, gain set 2) through
-``ControllerPolicy`` on every observation and applies
+``ResidualControllerWrapper`` runs a base controller (default TSID-Adm) through
+``ControllerPolicy`` on every 1 ms observation and applies
 
-    action_env = clip(a_base + scale * a_residual, -1, 1)
+    action_env = clip(a_base + scale * r, -1, 1)
 
-where a_base = tau_base / limit and a_residual in [-1, 1] is the agent's action; the residual
-torque is therefore at most ``scale`` times the torque limits (default 0.05: 15 N m at the
-hips, 75 N at the knees). ``info["base_controller"]`` at reset records the base configuration
-(JSON-serialisable) and each step's ``info["base_action"]`` the base action.
+where a_base = tau_base / limit and r is the agent's residual a in [-1, 1], held for
+``policy_period`` ms (default 10) and low-pass filtered at ``smoothing_hz`` (default 10 Hz;
+``None`` turns the filter off); the residual torque is at most ``scale`` times the torque
+limits (default 0.01: 3 N m at the hips, 15 N at the knees). The defaults are set so that
+uniform random exploration does not destabilise the base on soft and medium ground
+(``tests/test_env.py``): a white 5 % residual at 1 kHz took TSID-Adm's snap cost on soft
+ground from 48 to 2.8e4 m/s^4; held 10 ms, filtered at 10 Hz and at 1 % the runs stand with a
+state cost of 6-9 mm and a snap cost of 300 (soft) to 2000 (medium) m/s^4. At 2 % a held random
+residual already makes medium ground fall within 4 s. On stiff ground TSID-Adm withstands no
+persistent random residual at all: 0.1 % (0.3 N m, 1.5 N) made every gain set fall within
+0.9 s for some seed -- the sensitivity behind the paper's stiff-noisy failures; there the
+residual has to learn a stabilising correction from the start. Rewards are summed over the
+period.
 
-If the base controller fails (its QP has no solution), the episode terminates at that step
-without stepping the robot: ``info["termination_reason"]`` = "controller-failed: ..." names the
-failure, the reward is 0. Nothing is raised, so a training run survives it.
+The base gain set follows the ground (``BASE_GAIN_SCHEDULE``, on the nominal stiffness of the
+episode): TSID-Adm set 2 (w_u = 1e-8) on soft ground (alpha < 0.03), set 4 (1e-10) on medium
+ground (alpha < 0.3) and set 5 (1e-11) on stiffer ground: in the reproduction of the paper's
+grid these are the sets stable on both the noiseless and the noisy version of their ground
+(where one exists) with the lowest state cost. Gain sets for a stiffness the gain file lacks are
+designed once per process and cached (``controllers.registry``), not at each reset.
+
+``info["base_controller"]`` at reset records the base configuration (JSON-serialisable) and each
+step's ``info["base_action"]`` the base action of its last millisecond. If the base controller
+fails (its QP has no solution), the episode terminates there without stepping the robot:
+``info["termination_reason"]`` = "controller-failed: ..." names the failure, the reward is
+minus the fall penalty. Nothing is raised, so a training run survives it.
 """
 
 from __future__ import annotations
@@ -23,24 +41,39 @@ import gymnasium as gym
 import numpy as np
 
 from agents.controller_policy import ControllerPolicy
+from viscobal_env.actions import ActionMap
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
+from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.errors import ConfigError
-from viscobal_env.validation import is_real, mapping
+from viscobal_env.validation import integer, is_real, mapping
 
-DEFAULT_BASE = {"controller": "tsid-adm", "gain_index": 2, "estimator": "kinematic", "alpha": None}
+#: TSID-Adm's gain set by ground: (alpha upper bound, gain index), see the module docstring.
+BASE_GAIN_SCHEDULE = ((0.03, 2), (0.3, 4), (100.0, 5))
+DEFAULT_BASE = {"controller": "tsid-adm", "gain_index": BASE_GAIN_SCHEDULE, "estimator": "kinematic", "alpha": None}
+#: Env options the residual env sets itself (the base controller needs raw torques every 1 ms).
+OWNED_ENV_OPTIONS = ("action_mode", "action_scale", "target_range", "action_smoothing", "policy_period")
 
 
 class ResidualControllerWrapper(gym.Wrapper):
-    """Adds a scaled residual action to a base controller's action (module docstring).
+    """Adds a scaled, held and filtered residual action to a base controller's (module docstring).
 
     Args:
-        env: a ``VisoElasticBalance-v0`` env.
+        env: a ``VisoElasticBalance-v0`` env with raw torque actions and a 1 ms policy period.
         base_controller: {"controller", "gain_index", "estimator", "alpha"} for
             ``ControllerPolicy``; missing keys take ``DEFAULT_BASE``.
         residual_scale: the residual's share of the torque limits, in (0, 1].
+        policy_period: control steps of 1 ms per residual action, in [1, 1000].
+        smoothing_hz: cut-off of the residual's 1 kHz low-pass [Hz], or None for none.
     """
 
-    def __init__(self, env: gym.Env, base_controller: dict[str, Any] | None = None, residual_scale: float = 0.05):
+    def __init__(
+        self,
+        env: gym.Env,
+        base_controller: dict[str, Any] | None = None,
+        residual_scale: float = 0.01,
+        policy_period: int = 10,
+        smoothing_hz: float | None = 10.0,
+    ):
         super().__init__(env)
         config = {**DEFAULT_BASE, **mapping("base_controller", base_controller, DEFAULT_BASE)}
         if not is_real(residual_scale) or not 0.0 < residual_scale <= 1.0:
@@ -52,32 +85,57 @@ class ResidualControllerWrapper(gym.Wrapper):
         )
         self.base_config = self.base.config()
         self.residual_scale = float(residual_scale)
+        self.policy_period = integer("policy_period (control steps per residual action)", policy_period, 1, 1000)
+        self._smoother = ActionMap(
+            "torque",
+            smoothing="none" if smoothing_hz is None else "lowpass",
+            smoothing_hz=20.0 if smoothing_hz is None else smoothing_hz,
+            dt=CONTROL_PERIOD,
+        )
+        self.smoothing_hz = smoothing_hz
         self._obs = None
 
     def reset(self, **kwargs):
-        """Reset the env and the base controller (and its EKF)."""
+        """Reset the env, the residual filter and the base controller (and its EKF)."""
         obs, info = self.env.reset(**kwargs)
         self._obs = obs
         self._first = True
-        info = {**info, "base_controller": dict(self.base_config), "residual_scale": self.residual_scale}
+        self._smoother.reset(np.zeros(4), np.zeros(4), np.zeros(4))
+        info = {
+            **info,
+            "base_controller": dict(self.base_config),
+            "residual_scale": self.residual_scale,
+            "policy_period": self.policy_period,
+            "smoothing_hz": self.smoothing_hz,
+        }
         return obs, info
 
     def step(self, action):
-        """Step with clip(base action + scale * residual action, -1, 1)."""
+        """Hold the residual for ``policy_period`` ms on top of the base; rewards summed."""
         action = as_action(action)
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action must be finite (4 residual torques in [-1, 1]), got {action.tolist()}")
-        base, _ = self.base.predict(self._obs, episode_start=np.array([self._first]))
-        self._first = False
-        # a failed base controller returns all-NaN, which the env takes as its give-up signal
-        total = np.clip(base + self.residual_scale * np.clip(action, -1.0, 1.0), -1.0, 1.0)
-        obs, reward, terminated, truncated, info = self.env.step(total)
-        self._obs = obs
-        info = {**info, "base_action": base, "residual_clipped": bool(np.any(np.abs(action) > 1.0))}
+        sums: dict[str, float] = {}
+        total_reward = 0.0
+        for _ in range(self.policy_period):
+            base, _ = self.base.predict(self._obs, episode_start=np.array([self._first]))
+            self._first = False
+            residual = self._smoother.command(action, None, None)
+            # a failed base controller returns all-NaN, which the env takes as its give-up signal
+            total = np.clip(base + self.residual_scale * np.clip(residual, -1.0, 1.0), -1.0, 1.0)
+            obs, reward, terminated, truncated, info = self.env.step(total)
+            self._obs = obs
+            total_reward += reward
+            for key, value in info.items():
+                if key.startswith("reward_"):
+                    sums[key] = sums.get(key, 0.0) + value
+            if terminated or truncated:
+                break
+        info = {**info, **sums, "base_action": base, "residual_clipped": bool(np.any(np.abs(action) > 1.0))}
         failure = self.base.failures[0]
         if failure is not None:
             info["termination_reason"] = f"controller-failed: base controller {failure}"
-        return obs, reward, terminated, truncated, info
+        return obs, total_reward, terminated, truncated, info
 
 
 class VisoElasticBalanceResidualEnv(gym.Env):
@@ -85,13 +143,29 @@ class VisoElasticBalanceResidualEnv(gym.Env):
 
     A plain ``gym.Env`` that owns the wrapped env (so that it is its own ``unwrapped``, as
     Gymnasium's checker expects of a registered env). Keyword arguments: ``base_controller``,
-    ``residual_scale`` (see the wrapper) and every ``VisoElasticBalanceEnv`` argument.
+    ``residual_scale``, ``policy_period``, ``smoothing_hz`` (see the wrapper) and every
+    ``VisoElasticBalanceEnv`` argument except ``OWNED_ENV_OPTIONS``.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
-    def __init__(self, base_controller: dict[str, Any] | None = None, residual_scale: float = 0.05, **env_kwargs):
-        self.inner = ResidualControllerWrapper(VisoElasticBalanceEnv(**env_kwargs), base_controller, residual_scale)
+    def __init__(
+        self,
+        base_controller: dict[str, Any] | None = None,
+        residual_scale: float = 0.01,
+        policy_period: int = 10,
+        smoothing_hz: float | None = 10.0,
+        **env_kwargs,
+    ):
+        owned = sorted(set(env_kwargs) & set(OWNED_ENV_OPTIONS))
+        if owned:
+            raise ConfigError(
+                f"the residual env sets {list(OWNED_ENV_OPTIONS)} itself (its base needs raw torques every 1 ms); "
+                f"got {owned}: use residual_scale, policy_period and smoothing_hz instead"
+            )
+        self.inner = ResidualControllerWrapper(
+            VisoElasticBalanceEnv(**env_kwargs), base_controller, residual_scale, policy_period, smoothing_hz
+        )
         base = self.inner.env
         self.action_space = base.action_space
         self.observation_space = base.observation_space

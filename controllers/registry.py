@@ -54,7 +54,13 @@ def gain_sets(name: str, alpha: float) -> list[GainSet]:
     check_positive("alpha", alpha, "[-] (K = alpha * 2e5 N/m)")
     key = CONTROLLERS[name][1]
     sets = [s for s in _gain_file()[key] if s.alpha == alpha]
-    return sets if sets else tune_all([alpha])[key]
+    return sets if sets else _designed(float(alpha))[key]
+
+
+@lru_cache(maxsize=256)
+def _designed(alpha: float) -> dict[str, list[GainSet]]:
+    """The gain sets of every controller designed for an alpha the gain file lacks (LQR, ~0.3 s once)."""
+    return tune_all([alpha])
 
 
 ESTIMATORS = ("kinematic", "ekf")

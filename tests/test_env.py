@@ -190,7 +190,7 @@ def test_residual_env_adds_the_scaled_residual_and_records_its_base():
     obs, info = env.reset(seed=0, options={"scenario": "soft"})
     assert info["base_controller"] == {
         "controller": "tsid-adm",
-        "gain_index": 2,
+        "gain_index": [[0.03, 2], [0.3, 4], [100.0, 5]],
         "estimator": "kinematic",
         "alpha": None,
     }
@@ -308,7 +308,8 @@ def test_base_controller_failure_ends_the_residual_episode_with_a_reason(monkeyp
     env = gym.make("VisoElasticBalanceResidual-v0", base_controller=_FAILING_BASE)
     _fail_after(env.unwrapped.inner.base, 30, monkeypatch)
     terminated, reward, info = _run_to_end(env, lambda obs: np.zeros(4))
-    assert terminated and reward == -100.0 and info["episode_steps"] == 29  # the fall penalty
+    # 9 alive steps of this 10 ms period, then the fall penalty of the give-up step
+    assert terminated and -100.0 < reward < -90.0 and info["reward_fall"] == -100.0 and info["episode_steps"] == 29
     assert info["termination_reason"] == (
         "controller-failed: base controller tsid-flex-k failed at t = 0.029 s: "
         "QP solve failed with status 'primal infeasible' after 12 iterations: injected"
@@ -434,3 +435,31 @@ def test_smoothing_lowers_the_snap_of_random_actions():
             *_, info = env.step(rng.uniform(-1.0, 1.0, 4))
         snaps[smoothing] = info["episode_snap_cost"]
     assert snaps["lowpass"] < 0.5 * snaps["none"] and snaps["rate"] < 0.5 * snaps["none"], snaps
+
+
+@pytest.mark.parametrize("ground", ["soft", "medium"])
+def test_random_residual_exploration_does_not_topple_the_base(ground):
+    env = gym.make("VisoElasticBalanceResidual-v0", scenario=ground, episode_duration=2.0)
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    while True:
+        *_, terminated, truncated, info = env.step(rng.uniform(-1.0, 1.0, 4))
+        if terminated or truncated:
+            break
+    assert truncated and not terminated, info["termination_reason"]
+    assert info["episode_state_cost"] < 0.02  # TSID-Adm alone: 3 mm (soft), 1 mm (medium)
+
+
+def test_the_residual_base_gain_set_follows_the_ground_and_is_designed_once(monkeypatch):
+    import controllers.registry as registry
+
+    calls = []
+    design = registry.tune_all
+    monkeypatch.setattr(registry, "tune_all", lambda alphas: calls.append(alphas) or design(alphas))
+    env = gym.make("VisoElasticBalanceResidual-v0", stiffness_range=(0.02, 0.5))
+    base = env.unwrapped.inner.base
+    assert [base.gain_for(a) for a in (0.01, 0.1, 1.0)] == [2, 4, 5]
+    for _ in range(3):
+        env.reset(seed=3, options={"stiffness": 0.0421})  # an alpha the gain file lacks
+        env.step(np.zeros(4))  # the base controller is built at the first step of an episode
+    assert calls == [[0.0421]]  # designed at the first reset only (it took 0.35 s at every reset)
