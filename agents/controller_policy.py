@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from controllers.registry import check_controller_name, make_controller
-from viscobal_env.config import CONTROL_PERIOD
+from viscobal_env.config import CONTROL_PERIOD, STIFFNESS_PRESETS
 from viscobal_env.errors import ConfigError, ControllerFailure
 from viscobal_env.layout import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
@@ -58,6 +58,20 @@ def measurement_from_observation(obs: np.ndarray, t: float) -> Measurement:
     return Measurement(
         t=t, q=q, v=obs[_V], f=obs[_S["contact_forces"]].copy(), df=obs[_S["contact_force_rates"]].copy()
     )
+
+
+def alpha_from_observation(obs: np.ndarray) -> float:
+    """The nominal stiffness alpha of an observation's log10_stiffness entry.
+
+    The entry is float32, so 10**entry misses the alpha it encodes by up to ~1e-7 relative;
+    an alpha within 1e-6 of one of the paper's grounds is that ground's exactly, so the
+    controller gets the packaged gains rather than gains designed for a rounded alpha.
+    """
+    alpha = float(10.0 ** float(obs[OBSERVATION_STRUCTURE["log10_stiffness"]][0]))
+    for ground in STIFFNESS_PRESETS.values():
+        if abs(alpha - ground) <= 1e-6 * ground:
+            return ground
+    return alpha
 
 
 def _check_schedule(gain_index) -> tuple[tuple[float, int], ...]:
@@ -128,9 +142,7 @@ class ControllerPolicy:
         }
 
     def _start(self, i: int, obs: np.ndarray) -> None:
-        alpha = (
-            self.alpha if self.alpha is not None else float(10.0 ** obs[OBSERVATION_STRUCTURE["log10_stiffness"]][0])
-        )
+        alpha = self.alpha if self.alpha is not None else alpha_from_observation(obs)
         ctrl = make_controller(
             self.controller, gain_index=self.gain_for(alpha), alpha=alpha, model=self._model, estimator=self.estimator
         )

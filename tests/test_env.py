@@ -462,4 +462,5 @@ def test_the_residual_base_gain_set_follows_the_ground_and_is_designed_once(monk
     for _ in range(3):
         env.reset(seed=3, options={"stiffness": 0.0421})  # an alpha the gain file lacks
         env.step(np.zeros(4))  # the base controller is built at the first step of an episode
-    assert calls == [[0.0421]]  # designed at the first reset only (it took 0.35 s at every reset)
+    # designed at the first episode only (it took 0.35 s at every reset)
+    assert len(calls) == 1 and calls[0] == [pytest.approx(0.0421, rel=1e-6)]
