@@ -28,13 +28,29 @@ KNOWN_DEVIATIONS = [
 ]
 
 
+def plural(n: int, noun: str, nouns: str | None = None) -> str:
+    """``n`` and the noun, singular for 1: ``plural(2, "count")`` is "2 counts"."""
+    return f"{n} {noun if n == 1 else (nouns or noun + 's')}"
+
+
+def paper_sets(controller: str) -> int:
+    """How many gain sets the paper's counts are out of: 7, or 1 for Adm-Ctrl."""
+    return 1 if controller == "adm-ctrl" else 7
+
+
 def _stability_rows(points: list[Point]) -> tuple[list[str], list[str]]:
+    """The stability table's lines and the summary lines of the deviations section.
+
+    A count is compared with the paper's (✓/✗) only when it is over all the gain sets the
+    paper's count is over; a count over a subset (quick mode) says "subset: not compared", and
+    the summary says how many counts were compared and how many were not.
+    """
     table = stability_table(points)
     lines = [
         "| cell | " + " | ".join(LABELS[c] for c in CONTROLLER_ORDER) + " |",
         "|---|" + "---|" * len(CONTROLLER_ORDER),
     ]
-    mismatches = []
+    mismatches, compared, subsets = [], 0, 0
     for cell in list(FIGURE6_CELLS) + [FIGURE8_CELL]:
         cells = []
         for ctrl in CONTROLLER_ORDER:
@@ -46,15 +62,26 @@ def _stability_rows(points: list[Point]) -> tuple[list[str], list[str]]:
             text = f"{entry['stable']}/{entry['sets']}"
             if entry["some_seed"] != entry["stable"]:
                 text += f" ({entry['some_seed']} for some seed)"
-            if paper is not None:
-                ok = paper.agrees(entry["stable"]) if entry["sets"] == (1 if ctrl == "adm-ctrl" else 7) else None
-                mark = "" if ok is None else (" ✓" if ok else " ✗")
-                text += f" · paper {paper.text}{mark}"
-                if ok is False:
+            if paper is not None and entry["sets"] != paper_sets(ctrl):
+                subsets += 1
+                text += f" · paper {paper.text} (subset: not compared)"
+            elif paper is not None:
+                compared += 1
+                ok = paper.agrees(entry["stable"])
+                text += f" · paper {paper.text} {'✓' if ok else '✗'}"
+                if not ok:
                     mismatches.append(f"{cell} / {LABELS[ctrl]}: {entry['stable']} stable vs paper {paper.text}")
             cells.append(text)
         lines.append(f"| {cell} | " + " | ".join(cells) + " |")
-    return lines, mismatches
+    summary = [f"- Stability count differs: {m}." for m in mismatches]
+    if compared and not mismatches:
+        scope = f" among the {plural(compared, 'count')} compared" if subsets else ""
+        summary.append(f"- No stability count differs{scope}.")
+    if subsets:
+        summary.append(
+            f"- Not compared with the paper: {plural(subsets, 'count')} over a subset of the gain sets (quick mode)."
+        )
+    return lines, summary
 
 
 def _figure8_lines(points: list[Point]) -> list[str]:
@@ -86,14 +113,15 @@ def write_report(
     sensitivity: list[str] | None = None,
 ) -> Path:  # fmt: skip
     """Write REPORT.md next to the results."""
-    stability, mismatches = _stability_rows(points)
+    stability, summary = _stability_rows(points)
     optimal = pareto_optimal(points)
     lines = ["# viscobal reproduction of Flayols et al. (2021), Figure 6 and Tests A-D", "", *header, ""]
     lines += [
         "## Stable gain sets per cell",
         "",
         "A noisy point is stable when it is stable for every seed (QP solved, finite, state cost",
-        "<= 0.07 m); ✓/✗ compare with the paper's statement (docs/model.md §7).",
+        "<= 0.07 m); ✓/✗ compare with the paper's statement (docs/model.md §7), which counts all 7 gain",
+        "sets (Adm-Ctrl: 1); a count over a subset of them (quick mode) is not compared.",
         "",
         *stability,
         "",
@@ -115,10 +143,13 @@ def write_report(
     if medium_noisy:
         counts = {c: sum(p.controller == c for p in medium_noisy) for c in CONTROLLER_ORDER}
         text = ", ".join(f"{n} {LABELS[c]}" for c, n in counts.items() if n)
-        lines += ["", f"Paper, medium noisy: 7 Pareto-optimal points, 4 TSID-Rigid + 3 TSID-Adm; here: {text}."]
+        table = stability_table(points)
+        full = all(e["sets"] == paper_sets(ctrl) for (cell, ctrl), e in table.items() if cell == "medium-noisy")
+        note = "" if full else " (a front over a subset of the gain sets: not compared)"
+        lines += ["", f"Paper, medium noisy: 7 Pareto-optimal points, 4 TSID-Rigid + 3 TSID-Adm; here: {text}{note}."]
     lines += ["", "## Figure 8: soft noisy ground without Coulomb friction", "", *_figure8_lines(points), ""]
     lines += ["## Deviations from the paper", ""]
-    lines += [f"- Stability count differs: {m}." for m in mismatches] or ["- No stability count differs."]
+    lines += summary
     lines += [f"- {d}" for d in KNOWN_DEVIATIONS]
     if sensitivity:
         lines += ["", "## Sensitivity to the proposed model parameters", "", *sensitivity]

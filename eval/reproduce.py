@@ -3,15 +3,54 @@
 from __future__ import annotations
 
 import json
+import sys
+import tempfile
 import time
 from pathlib import Path
 
 from eval.analysis import aggregate
-from eval.figures import make_figures
+from eval.figures import TRAJECTORY_FIGURES, make_figures
 from eval.grid import DEFAULT_SEEDS, build_grid
-from eval.report import write_report
-from eval.runner import atomic_write, run_grid
+from eval.report import plural, write_report
+from eval.runner import Interrupted, Sweep, atomic_write, discard_invalid, run_grid
 from eval.sensitivity import run_sensitivity, sensitivity_lines
+from viscobal_env.errors import ConfigError
+
+
+def check_writable(out: Path) -> None:
+    """Create ``out`` and ``out/runs`` and write and remove a probe file in each.
+
+    Raises:
+        ConfigError: naming ``--out``, the directory and the OS error.
+    """
+    for directory in (out, out / "runs"):
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=directory, prefix=".viscobal-probe-") as probe:
+                probe.write(b"probe")
+                probe.flush()
+        except OSError as exc:
+            raise ConfigError(
+                f"--out must be a directory that can be created and written; {directory} is not: {exc}"
+            ) from exc
+
+
+def provenance(sweep: Sweep, wall: float, backend: str) -> str:
+    """The report's sentence on how many runs this invocation executed and how many came from the cache."""
+    total = sweep.executed + sweep.reused
+    where = f"{wall:.1f} s, {backend} backend"
+    if sweep.reused == 0:
+        text = f"This invocation executed all {total} runs ({where}); none came from the cache."
+    elif sweep.executed == 0:
+        text = f"This invocation executed no run ({where}); all {total} came from the cache."
+    else:
+        text = f"This invocation executed {sweep.executed} of the {total} runs ({where}); "
+        text += f"the other {sweep.reused} came from the cache."
+    n_invalid = sum(sweep.invalid.values())
+    if n_invalid:
+        reasons = ", ".join(f"{n} {reason}" for reason, n in sorted(sweep.invalid.items()))
+        text += f" It recomputed {plural(n_invalid, 'invalid cache entry', 'invalid cache entries')} ({reasons})."
+    return text
 
 
 def reproduce(
@@ -25,27 +64,52 @@ def reproduce(
     progress: bool = True,
     sensitivity: bool = False,
 ) -> dict:
-    """Run the grid (cached runs are skipped), then write results.csv, figures/ and REPORT.md.
+    """Run the grid (valid cached runs are reused), then write results.csv, figures/ and REPORT.md.
 
-    With ``sensitivity``, also run ``eval.sensitivity`` (TSID-Rigid on soft and medium ground
-    for each model-parameter variant) and add it to the report; an existing
-    ``sensitivity.json`` in ``out`` is reported either way.
+    ``out`` is checked for writability before any run starts. Cache entries that a figure would
+    read but the grid does not contain (runs of the full grid, in quick mode) are removed when
+    invalid, so the figure is reported missing instead of drawn from stale data. With
+    ``sensitivity``, also run ``eval.sensitivity`` (TSID-Rigid on soft and medium ground for each
+    model-parameter variant) and add it to the report; an existing ``sensitivity.json`` in ``out``
+    is reported either way.
 
     Returns:
-        {"runs": number of runs, "new_runs": runs executed now, "wall_s": seconds, "report": path,
-        "figures": written figure paths, "missing": figures without data}.
+        {"runs": number of runs, "new_runs": runs executed now, "reused": valid cache entries
+        reused, "invalid": invalid cache entries recomputed, per reason, "wall_s": seconds,
+        "backend", "jobs", "report": path, "figures": written figure paths, "missing": figures
+        without data}.
+
+    Raises:
+        ConfigError: ``out`` cannot be created or written, a bad backend argument, or an unreachable
+            ``address``.
+        SystemExit: SIGINT or SIGTERM stopped the sweep (code 128 + signal number), after a
+            one-line note on stderr; finished runs stay cached for the next invocation.
     """
     out = Path(out)
+    check_writable(out)
     specs = build_grid(tuple(range(seeds)), quick=quick)
-    cached_before = sum((out / "runs" / f"{s.run_id}.npz").exists() for s in specs)
     t0 = time.perf_counter()
-    rows = run_grid(specs, out, jobs=jobs, backend=backend, address=address, progress=progress)
+    try:
+        sweep = run_grid(specs, out, jobs=jobs, backend=backend, address=address, progress=progress)
+    except Interrupted as exc:
+        print(
+            f"viscobal reproduce: stopped by {exc}; finished runs are cached in {out / 'runs'}, rerun to resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + exc.signum) from None
     wall = time.perf_counter() - t0
-    points = aggregate(rows)
+    grid = set(specs)
+    for _, _, _, cases in TRAJECTORY_FIGURES:
+        for _, spec in cases:
+            if spec not in grid:
+                discard_invalid(out, spec)
+    points = aggregate(sweep.rows)
     figures, missing = make_figures(out, points)
     timing = {
         "runs": len(specs),
-        "new_runs": len(specs) - cached_before,
+        "new_runs": sweep.executed,
+        "reused": sweep.reused,
+        "invalid": sweep.invalid,
         "wall_s": wall,
         "backend": backend,
         "jobs": jobs,
@@ -55,8 +119,7 @@ def reproduce(
     header = [
         f"{len(specs)} runs ({subset}), "
         f"6 s each from the paper's initial state; results in `results.csv`, per-run logs in `runs/`.",
-        f"This invocation executed {timing['new_runs']} runs in {wall:.1f} s ({backend} backend); "
-        "the rest were cached.",
+        provenance(sweep, wall, backend),
     ]
     table = run_sensitivity(out, jobs=jobs) if sensitivity else None
     if table is None and (out / "sensitivity.json").exists():

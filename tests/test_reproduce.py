@@ -9,6 +9,7 @@ import pytest
 from eval.analysis import Point, aggregate, pareto_optimal
 from eval.grid import RunSpec, build_grid
 from eval.metrics import UNSTABLE_STATE_COST, score_run, snap_cost, state_cost
+from eval.report import write_report
 from eval.runner import read_results_csv, read_run, run_grid
 from viscobal.cli import main
 
@@ -59,7 +60,7 @@ def test_dask_backend_gives_the_same_bits_as_local(tmp_path):
     pytest.importorskip("distributed")
     local = run_grid(SMALL, tmp_path / "local", jobs=2, backend="local", progress=False)
     dask = run_grid(SMALL, tmp_path / "dask", jobs=2, backend="dask", progress=False)
-    assert local == dask
+    assert local.rows == dask.rows and local.executed == dask.executed == len(SMALL)
     assert filecmp.cmp(tmp_path / "local" / "results.csv", tmp_path / "dask" / "results.csv", shallow=False)
     for spec in SMALL:
         _, a = read_run(tmp_path / "local", spec)
@@ -83,7 +84,8 @@ def test_interrupted_sweep_resumes_to_the_same_results(tmp_path):
     assert sorted(p.name for p in cache.iterdir()) == sorted(f"{s.run_id}.npz" for s in done)  # no temp files
     assert not (tmp_path / "resumed" / "results.csv").exists()
     resumed = run_grid(SMALL, tmp_path / "resumed", jobs=2, progress=False)
-    assert resumed == straight
+    assert resumed.rows == straight.rows
+    assert (resumed.executed, resumed.reused, resumed.invalid) == (len(SMALL) - 2, 2, {})
     assert filecmp.cmp(tmp_path / "straight" / "results.csv", tmp_path / "resumed" / "results.csv", shallow=False)
     assert read_results_csv(tmp_path / "resumed" / "results.csv")[0]["controller"] == "tsid-flex-k"
 
@@ -107,7 +109,38 @@ def test_reproduce_quick_writes_results_figures_and_report(tmp_path, capsys):
     assert (tmp_path / "figures" / "figure6.png").stat().st_size > 20_000
     report = (tmp_path / "REPORT.md").read_text()
     assert "| soft |" in report and "Pareto-optimal points" in report
+    assert "executed all 60 runs" in report and "none came from the cache" in report and "the rest" not in report
+    # quick mode counts 3 of 7 gain sets: those are not compared; Adm-Ctrl's single set is
+    assert "| soft | 1/3 · paper 1/7 (subset: not compared) | 1/1 · paper 1/1 ✓ |" in report
+    assert "- No stability count differs among the 6 counts compared." in report
+    assert "- Not compared with the paper: 18 counts over a subset of the gain sets (quick mode)." in report
     out = capsys.readouterr().out
     assert "60 runs (60 new)" in out
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--jobs", "2"]) == 0
     assert "60 runs (0 new)" in capsys.readouterr().out  # the cache is reused
+    assert "executed no run (" in (tmp_path / "REPORT.md").read_text()
+    assert "all 60 came from the cache." in (tmp_path / "REPORT.md").read_text()
+
+
+def _points(cell, controller, stable, sets):
+    return [Point(cell, controller, i, 1.0, 1, int(i < stable), 0.01, 1.0, 0.0, 0.0, 1.0) for i in sets]
+
+
+def test_report_compares_only_counts_over_all_gain_sets(tmp_path):
+    subset = _points("soft", "tsid-rigid", 1, (0, 3, 6)) + _points("soft", "adm-ctrl", 1, (0,))
+    text = write_report(tmp_path / "quick.md", subset, figures=[], missing=[], header=[]).read_text()
+    assert "| soft | 1/3 · paper 1/7 (subset: not compared) | 1/1 · paper 1/1 ✓ |" in text
+    assert "- No stability count differs among the 1 count compared." in text
+    assert "- Not compared with the paper: 1 count over a subset of the gain sets (quick mode)." in text
+
+    full = _points("soft", "tsid-rigid", 1, range(7)) + _points("stiff", "tsid-rigid", 7, range(7))
+    text = write_report(tmp_path / "full.md", full, figures=[], missing=[], header=[]).read_text()
+    assert "1/7 · paper 1/7 ✓" in text and "7/7 · paper 7/7 ✓" in text
+    assert "subset: not compared" not in text and "Not compared with the paper" not in text
+    assert "- No stability count differs.\n" in text
+
+    wrong = _points("soft", "tsid-rigid", 3, range(7)) + subset[3:]
+    text = write_report(tmp_path / "wrong.md", wrong, figures=[], missing=[], header=[]).read_text()
+    assert "3/7 · paper 1/7 ✗" in text
+    assert "- Stability count differs: soft / TSID-Rigid: 3 stable vs paper 1/7." in text
+    assert "No stability count differs" not in text
