@@ -27,9 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from controllers.errors import ControllerFailure
 from controllers.registry import check_controller_name, make_controller
 from viscobal_env.config import CONTROL_PERIOD, STIFFNESS_PRESETS
-from viscobal_env.errors import ConfigError, ControllerFailure
+from viscobal_env.errors import ConfigError
 from viscobal_env.layout import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from controllers.errors import ControllerFailure
 from controllers.registry import make_controller
-from viscobal_env.errors import ControllerFailure
 from viscobal_env.scenarios import scenario
 from viscobal_env.sim import Simulator
 

@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from eval.analysis import Point, pareto_optimal  # noqa: E402
 from eval.grid import FIGURE6_CELLS, FIGURE8_CELL, RunSpec  # noqa: E402
 from eval.runner import cache_path, read_run  # noqa: E402
+from viscobal_env.config import CONTROL_PERIOD  # noqa: E402
 from viscobal_env.costs import snap_from_jerk  # noqa: E402
 
 MARKERS = {"tsid-rigid": "s", "adm-ctrl": "o", "tsid-adm": "*", "tsid-flex-k": "v"}
@@ -99,7 +100,7 @@ def _com_panels(out_dir: Path, cases: list[tuple[str, RunSpec]], path: Path, tit
         axes[0].plot(t, com[:, 0] - row["com_ref_y"], label=label)
         axes[1].plot(t, arrays["com_vel"][:, 0])
         axes[2].plot(t[:n], jerk[:, 0])
-        axes[3].plot(t[:n], snap_from_jerk(jerk, 1e-3)[:, 0])
+        axes[3].plot(t[:n], snap_from_jerk(jerk, CONTROL_PERIOD)[:, 0])
     for ax, name in zip(axes, ("c_y - c*_y [m]", "c'_y [m/s]", "c'''_y [m/s^3]", "c''''_y [m/s^4]"), strict=False):
         ax.set_ylabel(name, fontsize=8)
         ax.grid(alpha=0.3)

@@ -17,19 +17,24 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from controllers.registry import CONTROLLERS, gain_sets, make_controller
+from eval.episode import run_episode
 from eval.metrics import score_run
-from viscobal_env.episode import run_episode
-from viscobal_env.scenarios import scenario
+from viscobal_env.scenarios import Scenario, scenario
 from viscobal_env.sim import Simulator
 
 GROUNDS = ("soft", "medium", "stiff")
 #: The six Figure-6 cells and the Figure-8 cell, as scenario names.
 FIGURE6_CELLS = tuple(f"{g}{n}" for n in ("", "-noisy") for g in GROUNDS)
 FIGURE8_CELL = "soft-noisy-no-coulomb"
-CONTROLLER_ORDER = ("tsid-rigid", "adm-ctrl", "tsid-adm", "tsid-flex-k")
+CONTROLLER_ORDER = tuple(CONTROLLERS)  # the registry order: tsid-rigid, adm-ctrl, tsid-adm, tsid-flex-k
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
 #: Friction coefficient of the cone monitor (docs/model.md §2.3); f_min is not used there.
 MONITOR_MU = 0.3
+
+
+def estimator_for(sc: Scenario) -> str:
+    """The controllers' estimator in a condition of the study: the EKF with noise, else exact states."""
+    return "ekf" if sc.noisy else "kinematic"
 
 
 @dataclass(frozen=True, order=True)
@@ -72,11 +77,11 @@ def execute(spec: RunSpec) -> dict:
     t, com, com_vel, com_acc, com_jerk, f, and f_des for controllers that distribute forces.
     """
     if spec.controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {spec.controller!r}; valid names are {sorted(CONTROLLERS)}")
+        raise ValueError(f"controller must be one of {sorted(CONTROLLERS)}, got {spec.controller!r}")
     sc = scenario(spec.scenario)
     sim = Simulator(sc.sim_config())
     ctrl = make_controller(
-        spec.controller, gain_index=spec.gain_index, alpha=sc.alpha, model=sim.model, estimator=sc.estimator
+        spec.controller, gain_index=spec.gain_index, alpha=sc.alpha, model=sim.model, estimator=estimator_for(sc)
     )
     signals = ("f_des",) if hasattr(ctrl, "f_des") else ()
     traj = run_episode(

@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
 from controllers.registry import gain_sets, make_controller
+from eval.episode import run_episode
 from eval.metrics import score_run
-from eval.runner import atomic_write
-from viscobal_env.episode import run_episode
+from eval.runner import atomic_write, process_pool
+from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.model import BipedModel
 from viscobal_env.robot import BipedParams
 from viscobal_env.scenarios import scenario
@@ -45,7 +45,7 @@ def _run(args) -> tuple[str, str, str, int, bool]:
     traj = run_episode(sim, ctrl, 6.0)
     n = traj.n_steps
     scores = score_run(
-        traj.signals["com"][:n], traj.signals["com_jerk"][:n], ctrl.com_ref, 1e-3, traj.outcome == "completed"
+        traj.signals["com"][:n], traj.signals["com_jerk"][:n], ctrl.com_ref, CONTROL_PERIOD, traj.outcome == "completed"
     )
     return variant, cell, controller, gain_index, scores.stable
 
@@ -59,7 +59,7 @@ def run_sensitivity(out_dir: str | Path, *, cells=("soft", "medium"), controller
         for ctrl in controllers
         for i in range(len(gain_sets(ctrl, scenario(cell).alpha)))
     ]
-    with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
+    with process_pool(jobs or os.cpu_count() or 1) as pool:
         results = list(pool.map(_run, tasks))
     table: dict = {}
     for variant, cell, ctrl, gain_index, stable in results:

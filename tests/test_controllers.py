@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from controllers.registry import CONTROLLERS, gain_sets, make_controller
+from eval.episode import run_episode
 from eval.metrics import score_run
 from viscobal_env.config import SimConfig
-from viscobal_env.episode import run_episode
 from viscobal_env.errors import ConfigError
 from viscobal_env.sensors import exact_measurement
 from viscobal_env.sim import Simulator

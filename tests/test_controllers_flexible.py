@@ -7,8 +7,9 @@ from controllers.lqr_tuning import FLEX_K_WU, design_flex_k, expected_costs
 from controllers.qp import friction_cone_rows
 from controllers.registry import make_controller
 from controllers.tsid_flex_k import FORCE_ACC_MAX, viability_upper_bounds
+from eval.episode import run_episode
+from eval.grid import estimator_for
 from eval.metrics import score_run
-from viscobal_env.episode import run_episode
 from viscobal_env.scenarios import SCENARIOS, scenario
 from viscobal_env.sim import Simulator
 
@@ -16,7 +17,7 @@ from viscobal_env.sim import Simulator
 def closed_loop(name, gain_index, scenario_name, seed=0, duration=6.0, **sim_overrides):
     sc = scenario(scenario_name)
     sim = Simulator(sc.sim_config(**sim_overrides))
-    ctrl = make_controller(name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=sc.estimator)
+    ctrl = make_controller(name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=estimator_for(sc))
     traj = run_episode(sim, ctrl, duration, sensors=sc.sensors(sim.model), rng=np.random.default_rng(seed))
     n = traj.n_steps
     scores = score_run(traj.signals["com"][:n], traj.signals["com_jerk"][:n], traj.signals["com"][0], 1e-3,
@@ -117,8 +118,8 @@ def test_one_noisy_run_per_controller_and_ground_completes_cleanly(name, ground)
 def test_scenarios_switch_noise_filter_and_friction_together():
     noisy, quiet, no_coulomb = scenario("soft-noisy"), scenario("soft"), scenario("soft-noisy-no-coulomb")
     assert noisy.sim_config().torque_filter_cutoff_hz == 30.0 and noisy.sim_config().joint_coulomb == "published"
-    assert quiet.sim_config().torque_filter_cutoff_hz is None and quiet.estimator == "kinematic"
-    assert no_coulomb.estimator == "ekf" and no_coulomb.sim_config().joint_coulomb == "off"
+    assert quiet.sim_config().torque_filter_cutoff_hz is None and estimator_for(quiet) == "kinematic"
+    assert estimator_for(no_coulomb) == "ekf" and no_coulomb.sim_config().joint_coulomb == "off"
     assert len(SCENARIOS) == 9
     with pytest.raises(ValueError, match="unknown scenario 'squishy'"):
         scenario("squishy")

@@ -14,9 +14,9 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 
 import viscobal_env
 from agents.controller_policy import ControllerPolicy
+from controllers.errors import SolverError
 from eval.grid import RunSpec, execute
 from viscobal_env.biped_env import GIVE_UP_REASON, OBSERVATION_STRUCTURE, VisoElasticBalanceEnv
-from viscobal_env.errors import SolverError
 
 IDS = ["VisoElasticBalance-v0", "VisoElasticBalanceResidual-v0"]
 RANDOMISED = dict(

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from controllers.joint_pd import StandingJointPD
+from eval.episode import run_episode
 from viscobal_env.config import SimConfig
-from viscobal_env.episode import run_episode
 from viscobal_env.errors import ConfigError
 from viscobal_env.sensors import NoiseParams, SensorModel
 from viscobal_env.sim import Simulator

@@ -68,7 +68,7 @@ def bench_model_terms(runs: int) -> list[float]:
 def bench_sim_episode_6s(runs: int) -> list[float]:
     """A whole 6 s episode (6000 steps) with the standing joint PD and logging."""
     from controllers.joint_pd import StandingJointPD
-    from viscobal_env.episode import run_episode
+    from eval.episode import run_episode
 
     sim = Simulator(SimConfig(stiffness_multiplier=1.0))
     ctrl = StandingJointPD(sim.model)
@@ -104,6 +104,7 @@ def bench_controller_step(name: str, runs: int, noisy: bool = True) -> list[floa
     import numpy as np
 
     from controllers.registry import make_controller
+    from eval.grid import estimator_for
     from viscobal_env.scenarios import scenario
 
     sc = scenario("medium-noisy" if noisy else "medium")
@@ -111,7 +112,7 @@ def bench_controller_step(name: str, runs: int, noisy: bool = True) -> list[floa
     sensors = sc.sensors(sim.model)
     rng = np.random.default_rng(0)
     gain_index = min(3, _n_gain_sets(name, sc.alpha) - 1)
-    ctrl = make_controller(name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=sc.estimator)
+    ctrl = make_controller(name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=estimator_for(sc))
 
     def measure():
         if sensors is None:

@@ -16,7 +16,7 @@ from viscobal_env import validation
 from viscobal_env.actions import DEFAULT_TARGET_RANGE, ActionMap
 from viscobal_env.config import CONTROL_PERIOD, SimConfig
 from viscobal_env.costs import RunningCosts
-from viscobal_env.episode import FallCriteria
+from viscobal_env.falls import FallCriteria
 from viscobal_env.layout import (
     OBS_BASE_POSE,
     OBS_BASE_VEL,

@@ -10,8 +10,9 @@ soft, medium, stiff    0.01,  off (exact state)      off         off            
 coulomb
 =====================  =====  =====================  ==========  ==============  =========
 
-In the noisy scenarios every controller estimates through the momentum EKF; in the noiseless
-ones the EKF is bypassed, as in the study. "published" Coulomb friction is what the published
+In the study the controllers estimate through the momentum EKF in the noisy conditions and use
+the exact state in the noiseless ones (the experiments' choice: ``eval.grid.estimator_for``).
+"published" Coulomb friction is what the published
 figures simulated (hips 4 N m, knees 0.4 N; see ``viscobal_env.config.COULOMB_PRESETS``).
 """
 
@@ -50,11 +51,6 @@ class Scenario:
         if not self.noisy:
             return None
         return SensorModel(params or NoiseParams(), model, self.sim_config().stiffness)
-
-    @property
-    def estimator(self) -> str:
-        """The controllers' estimator: "ekf" with noise, "kinematic" without."""
-        return "ekf" if self.noisy else "kinematic"
 
 
 def _build() -> dict[str, Scenario]:

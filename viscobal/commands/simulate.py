@@ -88,8 +88,9 @@ def _check_simulate_args(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the episode, write its log and plot, print its outcome and costs."""
     from controllers.joint_pd import StandingJointPD
+    from eval.episode import plot_trajectory, run_episode
     from viscobal_env.config import SimConfig, parse_stiffness
-    from viscobal_env.episode import FallCriteria, plot_trajectory, run_episode
+    from viscobal_env.falls import FallCriteria
     from viscobal_env.sensors import NoiseParams, SensorModel
     from viscobal_env.sim import Simulator
 

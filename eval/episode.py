@@ -1,4 +1,4 @@
-"""Run one episode of a controller on the simulator and log it at the control rate.
+"""The controller-driven episode: run a controller on the simulator, log it at the control rate.
 
 Logging follows the published analysis (docs/model.md §6.3): sample i is taken at the start of
 control step i, before the simulator advances; sample 0 is the initial state. A run of N steps
@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.errors import ControllerFailure
 from viscobal_env import kernels as k
-from viscobal_env.errors import ControllerFailure
+from viscobal_env.falls import FallCriteria
 from viscobal_env.sensors import SensorModel, exact_measurement
 from viscobal_env.sim import Simulator
 from viscobal_env.validation import check_positive
@@ -36,27 +37,6 @@ SIGNALS: dict[str, tuple[tuple[str, ...], str]] = {
     "ang_mom": (("x",), "kg m^2/s"),
     "in_contact": (("L", "R"), "-"),
 }
-
-
-@dataclass(frozen=True, kw_only=True)
-class FallCriteria:
-    """When an episode counts as a fall (the robot is lost even if the physics is finite)."""
-
-    max_base_tilt: float = 0.7  # [rad] |theta| beyond this is a fall
-    min_com_height: float = 0.25  # [m] CoM below this is a fall (nominal 0.41-0.53 m standing)
-
-    def __post_init__(self) -> None:
-        check_positive("max_base_tilt", self.max_base_tilt, "[rad]")
-        check_positive("min_com_height", self.min_com_height, "[m]")
-
-    def why_fallen(self, q: np.ndarray, com_z: float) -> str:
-        """Why the robot counts as fallen at (q, CoM height), or "" if it has not fallen."""
-        tilt = abs(float(np.arctan2(q[3], q[2])))
-        if tilt > self.max_base_tilt:
-            return f"base tilt {tilt:.3f} rad > max_base_tilt {self.max_base_tilt} rad"
-        if com_z < self.min_com_height:
-            return f"CoM height {com_z:.3f} m < min_com_height {self.min_com_height} m"
-        return ""
 
 
 @dataclass
