@@ -86,7 +86,7 @@ def _reference_qp(H, g, C, d, G, upper, tol=1e-10):
     for k in range(G.shape[0] + 1):
         for active in combinations(range(G.shape[0]), k):
             E = np.vstack([C, G[list(active)]])
-            if np.linalg.matrix_rank(E) < E.shape[0]:
+            if E.shape[0] and np.linalg.matrix_rank(E) < E.shape[0]:  # numpy < 2.1: no rank of an empty matrix
                 continue
             m = E.shape[0]
             kkt = np.block([[H, E.T], [E, np.zeros((m, m))]])
