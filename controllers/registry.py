@@ -73,6 +73,7 @@ def make_controller(
     alpha: float = 1.0,
     model: BipedModel | None = None,
     estimator: str = "kinematic",
+    gain_scale: float = 1.0,
     **options,
 ):
     """Build controller ``name`` with its gain set ``gain_index`` for stiffness ``alpha``.
@@ -84,6 +85,8 @@ def make_controller(
         model: the controller's model; a fresh ``BipedModel`` by default.
         estimator: "kinematic" (estimates = measurements, the noiseless study) or "ekf" (the
             momentum EKF with the published covariances, the noisy study).
+        gain_scale: every gain of the set multiplied by this factor > 0 (1 = as designed; a
+            sensitivity probe, e.g. 1 + 1e-12 to check that no verdict hinges on rounding).
         options: passed to the controller's constructor (e.g. ``paper_form=True``); TSID-Adm
             and TSID-Flex-K get ``contact_stiffness = alpha * 2e5`` N/m unless given.
 
@@ -102,4 +105,8 @@ def make_controller(
     cls = CONTROLLERS[name][0]
     if cls in _STIFFNESS_AWARE:
         options.setdefault("contact_stiffness", alpha * NOMINAL_STIFFNESS)
-    return cls(sets[gain_index].gains, model, **options)
+    gains = sets[gain_index].gains
+    if gain_scale != 1.0:
+        check_positive("gain_scale", gain_scale, "[-]")
+        gains = type(gains).from_array(gains.to_array() * gain_scale, design=gains.design)
+    return cls(gains, model, **options)

@@ -1,21 +1,50 @@
 """From result rows to the paper's comparison: per-point aggregates, Pareto fronts, stability table.
 
 A *point* is one controller at one gain set in one cell (scenario). Noiseless cells have one
-run per point; noisy cells one run per seed. A noisy point counts as stable when it is stable
-for every seed, and its costs are the means over the seeds (with their standard deviations);
-``stable_seeds`` says for how many seeds it was stable. Pareto optimality (docs/model.md
+run per point; noisy cells one run per noise seed (20 by default). ``stable_seeds`` says for how
+many seeds it was stable, ``stable_interval`` gives the 95 % Wilson score interval of that
+fraction. The counting rule (``STABILITY_RULE``): a point is stable when at least 3/4 of its
+seeds are (its one run for a noiseless point; 15 of 20 by default). With 20 seeds 15/20 is also
+the smallest count whose 95 % interval lies above 1/2. Counting "stable for every seed" instead
+would let one seed -- one rounding-sensitive trajectory -- flip a cell. The costs of a stable point
+are the means over its stable seeds (with their standard deviations). Pareto optimality (docs/model.md
 §6.5): a stable point is optimal unless another stable point of any controller in the same
 cell has both a strictly lower state cost and a strictly lower snap cost.
 """
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
 
 from eval.grid import CONTROLLER_ORDER
+
+#: How a point's runs become a verdict (module docstring), as the report states it.
+STABILITY_RULE = (
+    "a point is stable when at least 3/4 of its seeds are stable (its one run for a noiseless point, "
+    "15 of 20 for a noisy one)"
+)
+STABLE_SHARE = 0.75
+_Z95 = 1.959963984540054  # two-sided 95 % normal quantile
+
+
+def wilson_interval(successes: int, trials: int) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion (0, 1 for no trials)."""
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    z2 = _Z95 * _Z95
+    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = _Z95 * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def counts_as_stable(stable_seeds: int, seeds: int) -> bool:
+    """``STABILITY_RULE``: at least ``STABLE_SHARE`` of the seeds stable."""
+    return seeds > 0 and stable_seeds >= math.ceil(STABLE_SHARE * seeds)
 
 
 @dataclass(frozen=True)
@@ -28,16 +57,21 @@ class Point:
     w_u: float
     seeds: int
     stable_seeds: int
-    state_cost: float  # mean over seeds [m] (NaN unless stable in every seed)
+    state_cost: float  # mean over the stable seeds [m] (NaN unless the point is stable)
     snap_cost: float  # mean over seeds [m/s^4]
     state_cost_std: float
     snap_cost_std: float
     peak_jerk: float  # mean over seeds [m/s^3]
 
     @property
+    def stable_interval(self) -> tuple[float, float]:
+        """95 % Wilson interval of the stable fraction of the seeds."""
+        return wilson_interval(self.stable_seeds, self.seeds)
+
+    @property
     def stable(self) -> bool:
-        """Stable for every seed."""
-        return self.stable_seeds == self.seeds
+        """The verdict of ``STABILITY_RULE``."""
+        return counts_as_stable(self.stable_seeds, self.seeds)
 
 
 def aggregate(rows) -> list[Point]:
@@ -48,9 +82,9 @@ def aggregate(rows) -> list[Point]:
     points = []
     for (scn, ctrl, gain), runs in groups.items():
         stable = [r for r in runs if r["stable"]]
-        all_stable = len(stable) == len(runs)
+        verdict = counts_as_stable(len(stable), len(runs))
 
-        def stat(key, fn, runs=runs, ok=all_stable):
+        def stat(key, fn, runs=stable, ok=verdict):
             return float(fn([r[key] for r in runs])) if ok else float("nan")
 
         points.append(

@@ -27,7 +27,7 @@ GROUNDS = ("soft", "medium", "stiff")
 FIGURE6_CELLS = tuple(f"{g}{n}" for n in ("", "-noisy") for g in GROUNDS)
 FIGURE8_CELL = "soft-noisy-no-coulomb"
 CONTROLLER_ORDER = tuple(CONTROLLERS)  # the registry order: tsid-rigid, adm-ctrl, tsid-adm, tsid-flex-k
-DEFAULT_SEEDS = (0, 1, 2, 3, 4)
+DEFAULT_SEEDS = tuple(range(20))  # noise seeds per noisy point
 #: Friction coefficient of the cone monitor (docs/model.md §2.3); f_min is not used there.
 MONITOR_MU = 0.3
 
@@ -46,14 +46,18 @@ class RunSpec:
     gain_index: int
     seed: int = 0
     duration: float = 6.0  # [s]
+    gain_scale: float = 1.0  # [-] every gain multiplied by this (1 = the designed gains)
 
     @property
     def run_id(self) -> str:
         """A file-system-safe unique name."""
-        return f"{self.scenario}__{self.controller}__g{self.gain_index}__s{self.seed}__T{self.duration:g}"
+        run_id = f"{self.scenario}__{self.controller}__g{self.gain_index}__s{self.seed}__T{self.duration:g}"
+        return run_id if self.gain_scale == 1.0 else f"{run_id}__x{self.gain_scale!r}"
 
 
-def build_grid(seeds=DEFAULT_SEEDS, *, quick: bool = False, include_figure8: bool = True) -> list[RunSpec]:
+def build_grid(
+    seeds=DEFAULT_SEEDS, *, quick: bool = False, include_figure8: bool = True, gain_scale: float = 1.0
+) -> list[RunSpec]:
     """All runs of the study (``quick``: gain sets 0, 3 and 6 only, one seed, no Figure 8)."""
     seeds = tuple(seeds)[:1] if quick else tuple(seeds)
     cells = list(FIGURE6_CELLS) + ([FIGURE8_CELL] if include_figure8 and not quick else [])
@@ -65,7 +69,7 @@ def build_grid(seeds=DEFAULT_SEEDS, *, quick: bool = False, include_figure8: boo
             indices = [i for i in range(n_sets) if not quick or i in (0, 3, 6)]
             for gain_index in indices:
                 for seed in seeds if sc.noisy else (0,):
-                    specs.append(RunSpec(cell, name, gain_index, seed))
+                    specs.append(RunSpec(cell, name, gain_index, seed, gain_scale=gain_scale))
     return specs
 
 
@@ -81,7 +85,12 @@ def execute(spec: RunSpec) -> dict:
     sc = scenario(spec.scenario)
     sim = Simulator(sc.sim_config())
     ctrl = make_controller(
-        spec.controller, gain_index=spec.gain_index, alpha=sc.alpha, model=sim.model, estimator=estimator_for(sc)
+        spec.controller,
+        gain_index=spec.gain_index,
+        alpha=sc.alpha,
+        model=sim.model,
+        estimator=estimator_for(sc),
+        gain_scale=spec.gain_scale,
     )
     signals = ("f_des",) if hasattr(ctrl, "f_des") else ()
     traj = run_episode(

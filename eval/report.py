@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from eval.analysis import PAPER_STABILITY, Point, pareto_optimal, stability_table
+from eval.analysis import PAPER_STABILITY, STABILITY_RULE, Point, pareto_optimal, stability_table
 from eval.grid import CONTROLLER_ORDER, FIGURE6_CELLS, FIGURE8_CELL
 from eval.runner import atomic_write
 
@@ -84,6 +84,25 @@ def _stability_rows(points: list[Point]) -> tuple[list[str], list[str]]:
     return lines, summary
 
 
+def _seed_rows(points: list[Point]) -> list[str]:
+    """Per noisy cell and controller, every gain set's stable seeds with their interval."""
+    lines = ["| cell | controller | per gain set: stable seeds [95 % interval] |", "|---|---|---|"]
+    for cell in list(FIGURE6_CELLS) + [FIGURE8_CELL]:
+        for ctrl in CONTROLLER_ORDER:
+            sets = sorted(
+                (p for p in points if p.scenario == cell and p.controller == ctrl), key=lambda p: p.gain_index
+            )
+            if not sets or sets[0].seeds == 1:
+                continue
+            parts = []
+            for p in sets:
+                low, high = p.stable_interval
+                text = f"#{p.gain_index} {p.stable_seeds}/{p.seeds} [{low:.2f}, {high:.2f}]"
+                parts.append(f"**{text}**" if p.stable else text)
+            lines.append(f"| {cell} | {LABELS[ctrl]} | {' · '.join(parts)} |")
+    return lines
+
+
 def _figure8_lines(points: list[Point]) -> list[str]:
     table = stability_table(points)
     with_c, without_c = table.get(("soft-noisy", "tsid-rigid")), table.get((FIGURE8_CELL, "tsid-rigid"))
@@ -119,11 +138,19 @@ def write_report(
     lines += [
         "## Stable gain sets per cell",
         "",
-        "A noisy point is stable when it is stable for every seed (QP solved, finite, state cost",
-        "<= 0.07 m); ✓/✗ compare with the paper's statement (docs/model.md §7), which counts all 7 gain",
-        "sets (Adm-Ctrl: 1); a count over a subset of them (quick mode) is not compared.",
+        f"A run is stable when it completes with finite logs and a state cost <= 0.07 m. Counting rule: "
+        f'{STABILITY_RULE}. "(k for some seed)" counts the sets stable for at least one seed. ✓/✗ '
+        "compare with the paper's statement (docs/model.md §7), which counts all 7 gain sets "
+        "(Adm-Ctrl: 1); a count over a subset of them (quick mode) is not compared.",
         "",
         *stability,
+        "",
+        "## Stable seeds per gain set (noisy cells)",
+        "",
+        "Stable seeds / seeds and the 95 % Wilson interval of the stable fraction, per gain set "
+        "(0 = largest w_u); bold = counted stable.",
+        "",
+        *_seed_rows(points),
         "",
         "## Pareto-optimal points per cell",
         "",

@@ -63,6 +63,7 @@ def reproduce(
     address: str | None = None,
     progress: bool = True,
     sensitivity: bool = False,
+    gain_scale: float = 1.0,
 ) -> dict:
     """Run the grid (valid cached runs are reused), then write results.csv, figures/ and REPORT.md.
 
@@ -71,7 +72,8 @@ def reproduce(
     invalid, so the figure is reported missing instead of drawn from stale data. With
     ``sensitivity``, also run ``eval.sensitivity`` (TSID-Rigid on soft and medium ground for each
     model-parameter variant) and add it to the report; an existing ``sensitivity.json`` in ``out``
-    is reported either way.
+    is reported either way. ``gain_scale`` multiplies every gain (``RunSpec.gain_scale``): a
+    probe that no verdict hinges on rounding; ``seeds`` noise seeds per noisy point.
 
     Returns:
         {"runs": number of runs, "new_runs": runs executed now, "reused": valid cache entries
@@ -87,7 +89,7 @@ def reproduce(
     """
     out = Path(out)
     check_writable(out)
-    specs = build_grid(tuple(range(seeds)), quick=quick)
+    specs = build_grid(tuple(range(seeds)), quick=quick, gain_scale=gain_scale)
     t0 = time.perf_counter()
     try:
         sweep = run_grid(specs, out, jobs=jobs, backend=backend, address=address, progress=progress)

@@ -50,9 +50,21 @@ def test_pareto_front_and_seed_aggregation():
     assert not p.stable and p.stable_seeds == 1 and math.isnan(p.state_cost)
 
 
+def test_wilson_interval_and_the_counting_rule():
+    from eval.analysis import counts_as_stable, wilson_interval
+
+    low, high = wilson_interval(15, 20)  # textbook value: [0.531, 0.888]
+    assert low == pytest.approx(0.5313, abs=1e-4) and high == pytest.approx(0.8881, abs=1e-4)
+    assert wilson_interval(14, 20)[0] < 0.5 < wilson_interval(15, 20)[0]
+    assert wilson_interval(20, 20) == (pytest.approx(0.8389, abs=1e-4), 1.0)
+    assert [counts_as_stable(k, 20) for k in (14, 15)] == [False, True]
+    assert counts_as_stable(1, 1) and not counts_as_stable(0, 1) and counts_as_stable(2, 2)
+    assert not counts_as_stable(1, 2) and counts_as_stable(4, 5) and not counts_as_stable(3, 5)
+
+
 def test_grid_sizes():
     assert len(build_grid((0,), include_figure8=False)) == 132
-    assert len(build_grid()) == 66 + 5 * 66 + 5 * 22
+    assert len(build_grid()) == 66 + 20 * 66 + 20 * 22  # 20 noise seeds per noisy point
     assert len(build_grid(quick=True)) == 60
 
 

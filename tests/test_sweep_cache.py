@@ -141,7 +141,7 @@ def test_code_version_covers_package_version_gain_file_and_sources(tmp_path, mon
 
 @pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600)], ids=["umask022", "umask077"])
 def test_written_files_honour_the_umask(tmp_path, monkeypatch, umask, mode):
-    monkeypatch.setattr(reproduce_module, "build_grid", lambda seeds, quick: SPECS[:1])
+    monkeypatch.setattr(reproduce_module, "build_grid", lambda seeds, quick, gain_scale: SPECS[:1])
     previous = os.umask(umask)
     try:
         result = reproduce_module.reproduce(tmp_path, jobs=1, progress=False)
@@ -158,7 +158,7 @@ def test_written_files_honour_the_umask(tmp_path, monkeypatch, umask, mode):
 
 
 def test_report_header_counts_executed_and_reused_runs(tmp_path, monkeypatch):
-    monkeypatch.setattr(reproduce_module, "build_grid", lambda seeds, quick: SPECS[:3])
+    monkeypatch.setattr(reproduce_module, "build_grid", lambda seeds, quick, gain_scale: SPECS[:3])
     first = reproduce_module.reproduce(tmp_path, jobs=1, progress=False)
     assert (
         "executed all 3 runs (" in first["report"].read_text()
@@ -179,7 +179,7 @@ def test_report_header_counts_executed_and_reused_runs(tmp_path, monkeypatch):
 
 
 def test_invalid_entries_a_figure_would_read_outside_the_grid_are_removed(tmp_path, monkeypatch):
-    monkeypatch.setattr(reproduce_module, "build_grid", lambda seeds, quick: SPECS[:1])
+    monkeypatch.setattr(reproduce_module, "build_grid", lambda seeds, quick, gain_scale: SPECS[:1])
     stale = cache_path(tmp_path, RunSpec("soft", "tsid-flex-k", 2, 0))  # drawn in figure 3, not in this grid
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"not an npz file")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from eval.grid import DEFAULT_SEEDS
 from viscobal.commands import Command
 from viscobal_env.errors import ConfigError
 
@@ -12,7 +13,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``viscobal reproduce``."""
     parser.add_argument("--out", default="results", help="output directory (default results); cached runs are reused")
     parser.add_argument("--quick", action="store_true", help="a small subset (gain sets 0, 3, 6; one seed) for CI")
-    parser.add_argument("--seeds", type=int, default=5, help="noise seeds per noisy cell (default 5)")
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        default=len(DEFAULT_SEEDS),
+        help=f"noise seeds per noisy point (default {len(DEFAULT_SEEDS)})",
+    )
+    parser.add_argument(
+        "--gain-scale",
+        type=float,
+        default=1.0,
+        metavar="FACTOR",
+        help="multiply every gain by FACTOR > 0: a rounding probe, e.g. 1.000000000001, whose results.csv and "
+        "REPORT.md compare with the default run's (the per-run time-series figures need the default gains)",
+    )
     parser.add_argument("--jobs", type=int, default=None, help="worker processes (default: all CPUs)")
     parser.add_argument(
         "--backend", default="local", choices=("local", "dask"), help="where runs execute (default local)"
@@ -31,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
     result = reproduce(
         args.out, quick=args.quick, seeds=args.seeds, jobs=args.jobs, backend=args.backend, address=args.address,
-        sensitivity=args.sensitivity,
+        sensitivity=args.sensitivity, gain_scale=args.gain_scale,
     )  # fmt: skip
     print(f"{result['runs']} runs ({result['new_runs']} new) in {result['wall_s']:.1f} s; wrote {result['report']}")
     for missing in result["missing"]:
