@@ -193,7 +193,7 @@ def test_hostile_actions_and_one_compiled_signature():
             outcomes["episodes"] += 1
             env.reset(seed=int(rng.integers(2**31)))
     assert min(outcomes["accepted"], outcomes["rejected"]) >= 50, outcomes
-    assert len(ek.env_control_step.signatures) == 1, ek.env_control_step.signatures
+    assert len(ek.env_batch_step.signatures) == 1, ek.env_batch_step.signatures
 
 
 def test_hostile_residual_arguments():

@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from viscobal.bench_vector import bench_sync_vector_env_step_n32, bench_vector_env_step_n32
 from viscobal_env.config import SimConfig
 from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel, ModelTerms
@@ -264,6 +265,8 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
         "env_step": bench_env_step,
         "env_step_tsid-adm": bench_env_step_tsid_adm,
         "env_render_rgb_array": bench_env_render_rgb_array,
+        "vector_env_step_n32": bench_vector_env_step_n32,
+        "sync_vector_env_step_n32": bench_sync_vector_env_step_n32,
         "hopper_v5_step": bench_hopper_v5_step,
     },
 }

@@ -22,6 +22,8 @@ def _register() -> None:
             register(
                 id=env_id,
                 entry_point="viscobal_env.biped_env:VisoElasticBalanceEnv",
+                # gym.make_vec(..., vectorization_mode="vector_entry_point"): N robots, one compiled call per step
+                vector_entry_point="viscobal_env.vector_env:VisoElasticBalanceVectorEnv",
                 max_episode_steps=MAX_EPISODE_STEPS,
             )
     for env_id in (RESIDUAL_ENV_ID, RESIDUAL_ENV_ALIAS):

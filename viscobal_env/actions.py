@@ -21,6 +21,11 @@ Optional smoothing acts on the held action before the mapping, at 1 kHz:
 and ``"rate"`` (the action is a rate: a_f = clip(a_f + a * rate_limit * dt, -1, 1), so a = 0
 holds the command and the command moves at most ``rate_limit`` action units per second).
 Both start from a_f = 0 at reset, the standing command of the offset and target modes.
+
+The mapping is one compiled function, ``action_command``, on a packed configuration
+(``ActionMap.packed``, ``A_*`` offsets) and a per-episode state row (``AS_*`` offsets: the
+filtered action, tau_0, q_0, K_p, K_d), so that the env's compiled step (one robot or a batch,
+``viscobal_env.env_core``) and ``ActionMap.command`` run the same arithmetic.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 
 from viscobal_env import validation
 from viscobal_env.errors import ConfigError
+from viscobal_env.jit import kernel
 from viscobal_env.layout import TORQUE_LIMITS
 
 ACTION_MODES = ("torque", "torque_offset", "joint_targets")
@@ -39,6 +45,54 @@ SMOOTHING = ("none", "lowpass", "rate")
 DEFAULT_TARGET_RANGE = (0.2, 0.05, 0.2, 0.05)
 JOINT_PD_KP_SCALE = 1.0e4  # [1/s^2] K_p = scale diag(M0)_j
 JOINT_PD_KD_SCALE = 200.0  # [1/s] K_d = scale diag(M0)_j
+
+#: ``ActionMap.packed``: mode and smoothing (indices in ACTION_MODES, SMOOTHING), the low-pass
+#: gain 1 - exp(-2 pi f dt), action_scale, rate_limit * dt, target_range (4), 1 / limits (4).
+A_MODE, A_SMOOTHING, A_LOWPASS_GAIN, A_SCALE, A_RATE_STEP, A_TARGET_RANGE, A_INV_LIMITS = 0, 1, 2, 3, 4, 5, 9
+ACTION_PARAMS_SIZE = 13
+#: Per-episode state row: filtered action (4), tau_0 (4), q_0 (4), K_p (4), K_d (4).
+AS_FILTERED, AS_TAU0, AS_Q0, AS_KP, AS_KD = 0, 4, 8, 12, 16
+ACTION_STATE_SIZE = 20
+
+
+@kernel
+def action_command(params, state, action, q_joints, v_joints, out):
+    """Write this 1 ms step's command in limit units (u / limits) into ``out`` (module docstring).
+
+    ``action`` is the held action (finite), ``state`` the episode's row (its filtered action is
+    updated), ``q_joints``/``v_joints`` the true joint positions and velocities (read by
+    "joint_targets" only).
+    """
+    mode = params[A_MODE]
+    smoothing = params[A_SMOOTHING]
+    for j in range(4):
+        a = action[j]
+        if smoothing == 1.0:
+            c = min(max(a, -1.0), 1.0)
+            f = state[AS_FILTERED + j]
+            a = f + params[A_LOWPASS_GAIN] * (c - f)
+            state[AS_FILTERED + j] = a
+        elif smoothing == 2.0:
+            c = min(max(a, -1.0), 1.0)
+            a = min(max(state[AS_FILTERED + j] + c * params[A_RATE_STEP], -1.0), 1.0)
+            state[AS_FILTERED + j] = a
+        if mode == 0.0:
+            out[j] = a
+        elif mode == 1.0:
+            out[j] = state[AS_TAU0 + j] * params[A_INV_LIMITS + j] + params[A_SCALE] * a
+        else:
+            target = state[AS_Q0 + j] + a * params[A_TARGET_RANGE + j]
+            u = state[AS_TAU0 + j] + state[AS_KP + j] * (target - q_joints[j]) - state[AS_KD + j] * v_joints[j]
+            out[j] = u * params[A_INV_LIMITS + j]
+
+
+def reset_action_state(state: np.ndarray, tau0: np.ndarray, q_joints: np.ndarray, inertia_diag: np.ndarray) -> None:
+    """Start an episode in a state row: a_f = 0, static torques tau_0, posture q_0 and the joint PD gains."""
+    state[AS_FILTERED : AS_FILTERED + 4] = 0.0
+    state[AS_TAU0 : AS_TAU0 + 4] = tau0
+    state[AS_Q0 : AS_Q0 + 4] = q_joints
+    state[AS_KP : AS_KP + 4] = JOINT_PD_KP_SCALE * inertia_diag
+    state[AS_KD : AS_KD + 4] = JOINT_PD_KD_SCALE * inertia_diag
 
 
 class ActionMap:
@@ -75,45 +129,34 @@ class ActionMap:
         self.smoothing_hz = validation.real("smoothing_hz", smoothing_hz, "[Hz]", 1e-3, 1e3)
         self.rate_limit = validation.real("rate_limit", rate_limit, "[1/s] (action units per second)", 1e-3, 1e6)
         self.dt = dt
-        self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.smoothing_hz * dt)
-        self._inv_limits = 1.0 / TORQUE_LIMITS
-        self._filtered = np.zeros(4)
-        self._tau0 = np.zeros(4)
-        self._q0 = np.zeros(4)
-        self._kp = np.zeros(4)
-        self._kd = np.zeros(4)
+        packed = np.zeros(ACTION_PARAMS_SIZE)
+        packed[A_MODE] = ACTION_MODES.index(self.mode)
+        packed[A_SMOOTHING] = SMOOTHING.index(self.smoothing)
+        packed[A_LOWPASS_GAIN] = 1.0 - math.exp(-2.0 * math.pi * self.smoothing_hz * dt)
+        packed[A_SCALE] = self.action_scale
+        packed[A_RATE_STEP] = self.rate_limit * dt
+        packed[A_TARGET_RANGE : A_TARGET_RANGE + 4] = self.target_range
+        packed[A_INV_LIMITS : A_INV_LIMITS + 4] = 1.0 / TORQUE_LIMITS
+        self.packed = packed
+        self._state = np.zeros(ACTION_STATE_SIZE)
         self._out = np.zeros(4)
+        self._zeros = np.zeros(4)
 
     def reset(self, tau0: np.ndarray, q_joints: np.ndarray, inertia_diag: np.ndarray) -> None:
         """Start an episode: static torques tau_0, reset posture q_0 and diag(M0) of the joints."""
-        self._filtered[:] = 0.0
-        self._tau0[:] = tau0
-        self._q0[:] = q_joints
-        self._kp[:] = JOINT_PD_KP_SCALE * inertia_diag
-        self._kd[:] = JOINT_PD_KD_SCALE * inertia_diag
+        reset_action_state(self._state, tau0, q_joints, inertia_diag)
 
-    def command(self, action: np.ndarray, q_joints: np.ndarray, v_joints: np.ndarray) -> np.ndarray:
-        """This 1 ms step's command in limit units (u / limits), from the held ``action``."""
-        a = self._smooth(action)
-        out = self._out
-        if self.mode == "torque":
-            out[:] = a
-        elif self.mode == "torque_offset":
-            out[:] = self._tau0 * self._inv_limits + self.action_scale * a
-        else:
-            target = self._q0 + a * self.target_range
-            out[:] = (self._tau0 + self._kp * (target - q_joints) - self._kd * v_joints) * self._inv_limits
-        return out
+    def command(self, action: np.ndarray, q_joints: np.ndarray | None, v_joints: np.ndarray | None) -> np.ndarray:
+        """This 1 ms step's command in limit units (u / limits), from the held (finite) ``action``.
 
-    def _smooth(self, action: np.ndarray) -> np.ndarray:
-        if self.smoothing == "none":
-            return action
-        f = self._filtered
-        if self.smoothing == "lowpass":
-            f += self._alpha * (np.clip(action, -1.0, 1.0) - f)
-        else:
-            np.clip(f + np.clip(action, -1.0, 1.0) * (self.rate_limit * self.dt), -1.0, 1.0, out=f)
-        return f
+        ``q_joints``, ``v_joints`` (the true joint states) are read in "joint_targets" mode only
+        and may be None otherwise. Returns this map's output buffer (overwritten by the next call).
+        """
+        action = np.ascontiguousarray(action, dtype=np.float64)
+        q = self._zeros if q_joints is None else np.ascontiguousarray(q_joints, dtype=np.float64)
+        v = self._zeros if v_joints is None else np.ascontiguousarray(v_joints, dtype=np.float64)
+        action_command(self.packed, self._state, action, q, v, self._out)
+        return self._out
 
     def config(self) -> dict:
         """A JSON-serialisable description."""

@@ -1,21 +1,35 @@
 """Compiled kernels of the Gym task ``VisoElasticBalance-v0``: observation, reward inputs, checks.
 
-``env_control_step`` runs one env step as one compiled call on a simulator's state row (the
-``viscobal_env.kernels`` layout): action to torques, the physics ``control_step``, the
+``env_control_step`` runs one env control step as one compiled call on a simulator's state row
+(the ``viscobal_env.kernels`` layout): action to torques, the physics ``control_step``, the
 observation (layout ``viscobal_env.layout``) and the post-step terms (``E_*`` offsets).
-Every argument is a flat per-robot buffer, so a batched env runs it over rows of (N, ...) arrays.
+Every argument is a flat per-robot buffer.
+
+``env_batch_step`` runs one env step (a whole policy period) of N robots in one compiled call
+on the rows of (N, ...) arrays: per robot ``env_robot_step`` -- per 1 ms the push wrench,
+the action map (``viscobal_env.actions.action_command``), ``env_control_step``, the running
+costs, the termination checks and the reward terms (``viscobal_env.rewards.reward_terms``);
+then the (noisy) observation. The single env is the N = 1 case of this call
+(``viscobal_env.env_core``), so single and batched robots do the same floating-point work.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from viscobal_env.actions import ACTION_PARAMS_SIZE, ACTION_STATE_SIZE, action_command
 from viscobal_env.jit import kernel
 from viscobal_env.kernels import (
+    OFF_PF,
     R_ACOM,
     R_COM,
     R_JCOM,
+    R_SUBSTEPS,
     R_VCOM,
+    S_DT,
+    STATUS_NONFINITE_INPUT,
+    STATUS_OK,
+    TERMS_SIZE,
     X_CMD,
     X_CONTACT,
     X_DF,
@@ -24,6 +38,7 @@ from viscobal_env.kernels import (
     X_REPORT,
     X_V,
     control_step,
+    rigid_body_terms,
     set_base_command,
 )
 from viscobal_env.layout import (
@@ -35,6 +50,7 @@ from viscobal_env.layout import (
     OBS_JOINT_VEL,
     OBS_LOG10_ALPHA,
 )
+from viscobal_env.rewards import REWARD_PARAMS_SIZE, RW_FALL, reward_terms
 
 E_STATE_SQ, E_SNAP_Y, E_SNAP_Z, E_SNAP_SQ, E_TILT, E_COM_Z, E_IN_BOUNDS = range(7)
 E_SAT = 7  # (2,) friction-cone saturation, left, right (1/0)
@@ -155,3 +171,206 @@ def env_control_step(p, sp, x, terms, action, limits, work, obs, bounds, out):
     )  # fmt: skip
     out[E_CLIPPED] = clipped
     return status
+
+
+# ---- the whole env step of one robot, and of a batch ------------------------------------------
+
+#: Per-robot work row of ``env_robot_step``: the ``env_control_step`` workspace (``W_*`` above)
+#: followed by: simulated time [s]; the push (on flag, start and end time [s], lateral force
+#: [N]); control steps of the episode; the running cost sums (sum |c_i - c*|^2, sum of completed
+#: |snap|^2, the newest |snap|^2; ``viscobal_env.costs.RunningCosts``); the noise flag and
+#: parameters (11 sigmas, encoder quantum, 4 force quanta; ``viscobal_env.sensors``); this step's
+#: 11 standard normals; the action-map state row (``viscobal_env.actions``); the command.
+W_TIME = ENV_WORK_SIZE
+W_PUSH_ON, W_PUSH_T0, W_PUSH_T1, W_PUSH_FORCE = W_TIME + 1, W_TIME + 2, W_TIME + 3, W_TIME + 4
+W_STEPS = W_TIME + 5
+W_STATE_SUM, W_SNAP_SUM, W_LAST_SNAP = W_TIME + 6, W_TIME + 7, W_TIME + 8
+W_NOISY = W_TIME + 9
+W_NOISE = W_NOISY + 1  # (16,): sigma (11), encoder quantum, force quanta (L y, L z, R y, R z)
+N_SIGMA, N_ENCODER, N_FORCE_QUANTUM, NOISE_PARAMS_SIZE = 0, 11, 12, 16
+W_NORMALS = W_NOISE + NOISE_PARAMS_SIZE  # (11,)
+W_ACTION = W_NORMALS + 11  # (ACTION_STATE_SIZE,)
+W_COMMAND = W_ACTION + ACTION_STATE_SIZE  # (4,)
+ROBOT_WORK_SIZE = W_COMMAND + 4
+
+#: Per-robot out row of ``env_robot_step``: the ``env_control_step`` terms (``E_*`` above) of
+#: the last control step, then the step's results: reward terms (alive, state, snap summed over
+#: the period; fall), reward, any action clipped, the last physics status, the termination code
+#: (``WHY_*``), terminated, truncated, control steps run.
+E_R_ALIVE, E_R_STATE, E_R_SNAP, E_R_FALL, E_REWARD = 24, 25, 26, 27, 28
+E_ANY_CLIPPED, E_STATUS, E_WHY, E_TERMINATED, E_TRUNCATED, E_RUN = 29, 30, 31, 32, 33, 34
+ROBOT_OUT_SIZE = 35
+
+#: Termination codes: none; diverged simulation; fall (tilt or CoM height); true observation
+#: outside its envelope; measured (noisy) observation outside it.
+WHY_NONE, WHY_DIVERGED, WHY_FELL, WHY_ENVELOPE, WHY_NOISY_ENVELOPE = 0, 1, 2, 3, 4
+
+#: Shared configuration of ``env_batch_step``: control steps per action (policy period),
+#: control steps per episode, fall criteria (max |theta| [rad], min CoM height [m]), then the
+#: packed reward (``viscobal_env.rewards``) and action map (``viscobal_env.actions``).
+C_PERIOD, C_EPISODE_STEPS, C_MAX_TILT, C_MIN_COM_Z = 0, 1, 2, 3
+C_REWARD = 4
+C_ACTION = C_REWARD + REWARD_PARAMS_SIZE
+CONFIG_SIZE = C_ACTION + ACTION_PARAMS_SIZE
+
+
+@kernel
+def _quantise_down(value, quantum):
+    """Quantise downward: value - mod(value, quantum), with NumPy's (Python's) floating modulo."""
+    m = np.fmod(value, quantum)
+    if m != 0.0:
+        if (quantum < 0.0) != (m < 0.0):
+            m += quantum
+    else:
+        m = np.copysign(0.0, quantum)
+    return value - m
+
+
+@kernel
+def env_noisy_observation(p, x, noise, normals, log10_alpha, obs):
+    """The measured observation under sensor noise (``viscobal_env.sensors.SensorModel.measure``).
+
+    ``noise`` holds the sigmas (11), the encoder quantum and the force quanta (4) (``N_*``
+    offsets), ``normals`` the 11 standard normals of this measurement, in the order of
+    ``sensors``: base y, base z, base velocity, f (4), f' (4).
+    """
+    qn = np.empty(8)
+    vn = np.empty(7)
+    zero_v = np.zeros(7)
+    true_terms = np.empty(TERMS_SIZE)
+    noisy_terms = np.empty(TERMS_SIZE)
+    for i in range(8):
+        qn[i] = x[X_Q + i]
+    for i in range(7):
+        vn[i] = x[X_V + i]
+    dq = noise[N_ENCODER]
+    for i in range(4, 8):
+        qn[i] = _quantise_down(qn[i], dq)
+    rigid_body_terms(p, x[X_Q : X_Q + 8], zero_v, False, true_terms)
+    rigid_body_terms(p, qn, zero_v, False, noisy_terms)
+    # (noisy left-foot pose)^-1 (true pose), in the noisy foot frame (angle theta + phi_lhip)
+    angle = np.arctan2(qn[3], qn[2]) + qn[6]
+    c = np.cos(angle)
+    s = np.sin(angle)
+    ey = true_terms[OFF_PF] - noisy_terms[OFF_PF]
+    ez = true_terms[OFF_PF + 1] - noisy_terms[OFF_PF + 1]
+    qn[0] += c * ey + s * ez + noise[N_SIGMA] * normals[0]
+    qn[1] += -s * ey + c * ez + noise[N_SIGMA + 1] * normals[1]
+    vn[0] += noise[N_SIGMA + 2] * normals[2]
+    for j in range(4):
+        obs[OBS_JOINT_POS + j] = qn[4 + j]
+    obs[OBS_BASE_POSE] = qn[0]
+    obs[OBS_BASE_POSE + 1] = qn[1]
+    obs[OBS_BASE_POSE + 2] = np.arctan2(qn[3], qn[2])
+    for j in range(3):
+        obs[OBS_BASE_VEL + j] = vn[j]
+    for j in range(4):
+        obs[OBS_JOINT_VEL + j] = vn[3 + j]
+        fn = x[X_F + j] + noise[N_SIGMA + 3 + j] * normals[3 + j]
+        obs[OBS_FORCES + j] = _quantise_down(fn, noise[N_FORCE_QUANTUM + j])
+        obs[OBS_FORCE_RATES + j] = x[X_DF + j] + noise[N_SIGMA + 7 + j] * normals[7 + j]
+    obs[OBS_LOG10_ALPHA] = log10_alpha
+
+
+@kernel
+def env_robot_step(p, sp, x, terms, action, work, obs, out, obs32, limits, bounds, box32, cfg):
+    """One env step of one robot: ``cfg[C_PERIOD]`` control steps of 1 ms with ``action`` held.
+
+    Each control step: the push wrench if the time is inside the push window, the action map's
+    command, ``env_control_step``, the step count, the running costs, the termination checks
+    and the reward terms; it stops early on a termination or at the end of the episode. Then
+    the observation: ``obs`` the exact one, or the noisy one if the row's noise flag is set
+    (from the row's normals, drawn by the caller), and ``obs32`` its float32 copy, checked
+    against ``box32`` (the float32 observation space) when noisy. ``out`` receives the results
+    (``E_*`` offsets). A non-finite ``action`` (the caller checks first) changes nothing and
+    sets ``E_RUN`` to -1.
+    """
+    for j in range(4):
+        if not np.isfinite(action[j]):
+            out[E_RUN] = -1.0
+            return
+    period = int(cfg[C_PERIOD])
+    reward_p = cfg[C_REWARD : C_REWARD + REWARD_PARAMS_SIZE]
+    action_p = cfg[C_ACTION : C_ACTION + ACTION_PARAMS_SIZE]
+    command = work[W_COMMAND : W_COMMAND + 4]
+    action_state = work[W_ACTION : W_ACTION + ACTION_STATE_SIZE]
+    r_alive = 0.0
+    r_state = 0.0
+    r_snap = 0.0
+    clipped = 0.0
+    why = WHY_NONE
+    status = STATUS_OK
+    run = 0
+    for _ in range(period):
+        t = work[W_TIME]
+        work[W_WRENCH] = 0.0
+        if work[W_PUSH_ON] != 0.0 and work[W_PUSH_T0] <= t and t < work[W_PUSH_T1]:
+            work[W_WRENCH] = work[W_PUSH_FORCE]
+        action_command(action_p, action_state, action, x[X_Q + 4 : X_Q + 8], x[X_V + 3 : X_V + 7], command)
+        status = env_control_step(p, sp, x, terms, command, limits, work, obs, bounds, out)
+        done = x[X_REPORT + R_SUBSTEPS]  # sub-steps completed
+        if status < 0:  # a non-finite command (finite actions give finite commands): nothing ran
+            status = STATUS_NONFINITE_INPUT
+            done = 0.0
+        work[W_TIME] = t + done * sp[S_DT]  # as Simulator.step books it
+        work[W_STEPS] += 1.0
+        work[W_STATE_SUM] += out[E_STATE_SQ]
+        work[W_SNAP_SUM] += work[W_LAST_SNAP]  # sample i completes the snap of sample i - 1
+        work[W_LAST_SNAP] = out[E_SNAP_SQ]
+        if status != STATUS_OK:
+            why = WHY_DIVERGED
+        elif not (out[E_TILT] <= cfg[C_MAX_TILT] and out[E_COM_Z] >= cfg[C_MIN_COM_Z]):
+            why = WHY_FELL
+        elif out[E_IN_BOUNDS] != 1.0:
+            why = WHY_ENVELOPE
+        alive, state, snap = reward_terms(reward_p, out[E_STATE_SQ], out[E_SNAP_SQ])
+        r_alive += alive
+        r_state += state
+        r_snap += snap
+        if out[E_CLIPPED] == 1.0:
+            clipped = 1.0
+        run += 1
+        if why != WHY_NONE or work[W_STEPS] >= cfg[C_EPISODE_STEPS]:
+            break
+    noisy = work[W_NOISY] != 0.0
+    if noisy:
+        env_noisy_observation(
+            p, x, work[W_NOISE : W_NOISE + NOISE_PARAMS_SIZE], work[W_NORMALS : W_NORMALS + 11],
+            work[W_LOG10_ALPHA], obs,
+        )  # fmt: skip
+    inside = True
+    for j in range(obs.shape[0]):
+        v = np.float32(obs[j])
+        obs32[j] = v
+        if not (box32[0, j] <= v <= box32[1, j]):
+            inside = False
+    if noisy and why == WHY_NONE and not inside:
+        why = WHY_NOISY_ENVELOPE
+    terminated = why != WHY_NONE
+    r_fall = -reward_p[RW_FALL] if terminated else 0.0
+    out[E_R_ALIVE] = r_alive
+    out[E_R_STATE] = r_state
+    out[E_R_SNAP] = r_snap
+    out[E_R_FALL] = r_fall
+    out[E_REWARD] = r_alive + r_state + r_snap + r_fall
+    out[E_ANY_CLIPPED] = clipped
+    out[E_STATUS] = status
+    out[E_WHY] = why
+    out[E_TERMINATED] = 1.0 if terminated else 0.0
+    out[E_TRUNCATED] = 1.0 if not terminated and work[W_STEPS] >= cfg[C_EPISODE_STEPS] else 0.0
+    out[E_RUN] = run
+
+
+@kernel
+def env_batch_step(p, sp, x, terms, actions, mask, work, obs, out, obs32, limits, bounds, box32, cfg):
+    """One env step of every robot i with ``mask[i]``: ``env_robot_step`` on row i of each array.
+
+    ``p`` (the packed model), ``limits``, ``bounds`` (the (2, 23) float64 envelope), ``box32``
+    (the (2, 23) float32 observation space) and ``cfg`` (``C_*``) are shared; ``sp``, ``x``,
+    ``terms``, ``actions`` (N, 4), ``work``, ``obs``, ``out`` and ``obs32`` have one row per robot.
+    """
+    for i in range(x.shape[0]):
+        if mask[i]:
+            env_robot_step(
+                p, sp[i], x[i], terms[i], actions[i], work[i], obs[i], out[i], obs32[i], limits, bounds, box32, cfg
+            )

@@ -21,15 +21,21 @@ mediocre one (1 cm: 0.02; snap 500: 0.002).
 unbounded below (snap dominates: -1.5e9 per step was seen under exploration), kept for
 comparison. ``Reward.terms`` returns each term; they sum to the reward and the env puts them in
 ``info["reward_alive" | "reward_state" | "reward_snap" | "reward_fall"]``.
+
+The terms are computed by one compiled function, ``reward_terms``, on the packed parameters
+``Reward.packed`` (``RW_*`` offsets): the env's compiled step (single and batched alike, see
+``viscobal_env.env_core``) and ``Reward.terms`` call it, so every path gives the same bits.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
+
+import numpy as np
 
 from viscobal_env import validation
 from viscobal_env.errors import ConfigError
+from viscobal_env.jit import kernel
 
 REWARDS = ("bounded", "quadratic")
 DEFAULT_WEIGHTS = {
@@ -39,6 +45,22 @@ DEFAULT_WEIGHTS = {
 DEFAULT_WIDTHS = {"state": 0.005, "snap": 200.0}  # sigma_c [m], sigma_s [m/s^4]
 #: Bounds of each weight (a finite weight keeps the reward finite on the bounded state).
 WEIGHT_BOUNDS = (0.0, 1e12)
+#: Layout of ``Reward.packed``: form (0 bounded, 1 quadratic), weights alive/state/snap,
+#: 1/sigma_c^2 [1/m^2], 1/sigma_s^2 [s^8/m^2], fall penalty (positive).
+RW_KIND, RW_ALIVE, RW_STATE, RW_SNAP, RW_INV_C2, RW_INV_S2, RW_FALL = range(7)
+REWARD_PARAMS_SIZE = 7
+
+
+@kernel
+def reward_terms(params, state_sq, snap_sq):
+    """(alive, state, snap) terms of one step from |e|^2 [m^2] and |s|^2 [m^2/s^8] (module docstring)."""
+    if params[RW_KIND] == 0.0:
+        return (
+            params[RW_ALIVE],
+            params[RW_STATE] * np.exp(-state_sq * params[RW_INV_C2]),
+            params[RW_SNAP] * np.exp(-snap_sq * params[RW_INV_S2]),
+        )
+    return params[RW_ALIVE], -params[RW_STATE] * state_sq, -params[RW_SNAP] * snap_sq
 
 
 class Reward:
@@ -61,19 +83,18 @@ class Reward:
             self.widths[key] = validation.real(f"reward_widths[{key!r}]", value, unit, 1e-9, 1e12)
         if self.kind == "quadratic" and widths:
             raise ConfigError("reward_widths apply to reward='bounded' only, got reward='quadratic'")
-        self._inv_c2 = 1.0 / self.widths["state"] ** 2
-        self._inv_s2 = 1.0 / self.widths["snap"] ** 2
+        w = self.weights
+        self.packed = np.array(
+            [
+                float(REWARDS.index(self.kind)), w["alive"], w["state"], w["snap"],
+                1.0 / self.widths["state"] ** 2, 1.0 / self.widths["snap"] ** 2, w.get("fall", 0.0),
+            ]
+        )  # fmt: skip
 
     def terms(self, state_sq: float, snap_sq: float) -> tuple[float, float, float]:
         """(alive, state, snap) terms of one step from |e|^2 [m^2] and |s|^2 [m^2/s^8]."""
-        w = self.weights
-        if self.kind == "bounded":
-            return (
-                w["alive"],
-                w["state"] * math.exp(-state_sq * self._inv_c2),
-                w["snap"] * math.exp(-snap_sq * self._inv_s2),
-            )
-        return w["alive"], -w["state"] * state_sq, -w["snap"] * snap_sq
+        alive, state, snap = reward_terms(self.packed, float(state_sq), float(snap_sq))
+        return float(alive), float(state), float(snap)
 
     @property
     def fall_penalty(self) -> float:

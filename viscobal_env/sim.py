@@ -35,6 +35,15 @@ _STATUS_TEXT = {
 }
 
 
+def divergence_text(status: int, time: float, steps: int, substeps_done: int) -> str:
+    """The text of a divergence: what happened (``status``), when, at which control and sub-step.
+
+    ``time`` [s] and ``steps`` are the simulated time and control-step count after the step that
+    diverged, ``substeps_done`` its completed sub-steps (``report[R_SUBSTEPS]``).
+    """
+    return f"{_STATUS_TEXT[status]} at t = {time:.4f} s (control step {steps}, sub-step {substeps_done + 1})"
+
+
 def study_initial_state(model: BipedModel, config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     """The paper's initial state (docs/model.md §2.7).
 
@@ -254,11 +263,22 @@ class Simulator:
         self.steps += 1
         if status != k.STATUS_OK:
             self.diverged = True
-            self.divergence_reason = (
-                f"{_STATUS_TEXT[status]} at t = {self.time:.4f} s (control step {self.steps}, sub-step {done + 1})"
-            )
+            self.divergence_reason = divergence_text(status, self.time, self.steps, done)
             return False
         return True
+
+    def copy_state(self, sp: np.ndarray, x: np.ndarray, terms: np.ndarray) -> None:
+        """Copy the three flat buffers a step kernel works on into ``sp``, ``x`` and ``terms``.
+
+        They are what ``advance`` hands its kernel: this simulator's parameter vector
+        (``SIM_PARAMS_SIZE``), state row (``STATE_SIZE``) and model-terms buffer (``TERMS_SIZE``).
+        A task that steps many robots in one compiled call (``viscobal_env.env_core``) resets
+        each robot here and copies it into its rows of (N, ...) arrays; the copies then evolve
+        on their own (this simulator's ``time``, ``steps`` and state no longer follow them).
+        """
+        sp[:] = self._sp
+        x[:] = self._x
+        terms[:] = self.terms.buffer
 
     @property
     def contact_anchors(self) -> np.ndarray:

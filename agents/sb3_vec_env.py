@@ -1,0 +1,179 @@
+"""Stable-Baselines3 on the batched env: ``SB3VecEnv``, an SB3 ``VecEnv`` over ``VisoElasticBalanceVectorEnv``.
+
+SB3 consumes the batched env directly, with no ``DummyVecEnv`` of N single envs: a step of all
+N robots is one compiled call (``viscobal_env.vector_env``). The adapter gives SB3's semantics:
+
+- same-step autoreset (the vector env runs in ``AutoresetMode.SAME_STEP``): a robot whose
+  episode ends is reset in that step; the returned observation is its new episode's first,
+  ``infos[i]["terminal_observation"]`` the last one of the ended episode,
+  ``infos[i]["TimeLimit.truncated"]`` = truncated and not terminated, ``dones`` = terminated or
+  truncated, and ``reset_infos[i]`` the new episode's reset info (as ``DummyVecEnv``);
+- ``infos[i]`` is the single env's info of robot i (the keys of ``info_keys`` only, if given:
+  fewer keys, less per-step work);
+- ``seed(s)`` / ``set_options(...)`` apply at the next ``reset`` only (SB3 2.x ``_seeds`` and
+  ``_options``), robot i seeded with s + i, so that robot i is the single env reset with seed s + i;
+- rewards as float32, as ``DummyVecEnv``.
+
+``get_attr``, ``set_attr`` and ``env_method`` reach robot i through the vector env's
+``RobotView`` (its ``factors``, ``np_random``, the shared configuration); ``env_is_wrapped`` is
+False (the robots carry no Gymnasium wrappers: use SB3's ``VecMonitor``/``VecNormalize``).
+
+Example:
+    >>> from stable_baselines3 import PPO
+    >>> from stable_baselines3.common.vec_env import VecMonitor
+    >>> venv = VecMonitor(SB3VecEnv(16, action_mode="torque_offset"))
+    >>> model = PPO("MlpPolicy", venv).learn(10_000)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+from viscobal_env import MAX_EPISODE_STEPS
+from viscobal_env.vector_env import VisoElasticBalanceVectorEnv
+
+
+def unbatch_infos(infos: dict[str, Any], rows: Sequence[int], keys: Sequence[str] | None = None) -> list[dict]:
+    """Per-robot info dicts from a vector info (Gymnasium's arrays and ``_key`` masks), for ``rows``.
+
+    Robot i's dict holds the keys whose mask is set for i, with the single env's types (Python
+    scalars and strings, arrays for the array-valued entries, dicts for nested infos such as
+    ``factors``); ``keys`` restricts the top-level keys.
+    """
+    out: list[dict] = [{} for _ in rows]
+    for key, value in infos.items():
+        if key.startswith("_") or (keys is not None and key not in keys):
+            continue
+        mask = infos[f"_{key}"]
+        if isinstance(value, dict):
+            nested = unbatch_infos(value, rows)
+            for d, i, sub in zip(out, rows, nested, strict=True):
+                if mask[i]:
+                    d[key] = sub
+        elif value.ndim == 1:
+            as_list = value.tolist()
+            for d, i in zip(out, rows, strict=True):
+                if mask[i]:
+                    d[key] = as_list[i]
+        else:
+            for d, i in zip(out, rows, strict=True):
+                if mask[i]:
+                    d[key] = value[i]
+    return out
+
+
+class SB3VecEnv(VecEnv):
+    """SB3 ``VecEnv`` of N robots of ``VisoElasticBalance-v0`` (module docstring).
+
+    Args:
+        num_envs: the number of robots (ignored with ``venv``).
+        venv: an existing ``VisoElasticBalanceVectorEnv`` in SAME_STEP autoreset mode; by default
+            one is built from ``num_envs``, ``max_episode_steps`` and ``env_kwargs``.
+        max_episode_steps: the time limit in env steps, as ``gym.make``'s ``TimeLimit`` (the
+            registered 6000), or None.
+        info_keys: the single-env info keys to put in ``infos[i]`` (default all).
+        **env_kwargs: the single env's arguments (stiffness_range, noise_probability, ...).
+    """
+
+    def __init__(
+        self,
+        num_envs: int | None = None,
+        *,
+        venv: VisoElasticBalanceVectorEnv | None = None,
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
+        info_keys: Sequence[str] | None = None,
+        **env_kwargs,
+    ) -> None:
+        if venv is None:
+            venv = VisoElasticBalanceVectorEnv(
+                1 if num_envs is None else num_envs, autoreset_mode=AutoresetMode.SAME_STEP,
+                max_episode_steps=max_episode_steps, **env_kwargs,
+            )  # fmt: skip
+        elif env_kwargs:
+            raise TypeError(f"pass either venv or env arguments, not both (got {sorted(env_kwargs)})")
+        if venv.autoreset_mode != AutoresetMode.SAME_STEP:
+            raise ValueError(
+                f"SB3VecEnv needs a vector env with autoreset_mode=SAME_STEP (SB3 resets in the ending step), "
+                f"got {venv.autoreset_mode}"
+            )
+        self.venv = venv
+        self.info_keys = None if info_keys is None else tuple(info_keys)
+        self._actions: np.ndarray | None = None
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+        self._rows = list(range(self.num_envs))
+
+    # ---- VecEnv API ---------------------------------------------------------------------------
+    def reset(self) -> VecEnvObs:
+        """Reset every robot with the pending seeds and options (then forgotten), as SB3's VecEnvs do."""
+        seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
+        options = self._options
+        if all(o == options[0] for o in options):
+            obs, infos = self.venv.reset(seed=seeds, options=options[0] or None)
+            self.reset_infos = unbatch_infos(infos, self._rows)
+        else:  # different options per robot: one masked reset each
+            for i, opts in enumerate(options):
+                mask = np.zeros(self.num_envs, dtype=np.bool_)
+                mask[i] = True
+                seed_i = None if seeds is None else [s if j == i else None for j, s in enumerate(seeds)]
+                obs, infos = self.venv.reset(seed=seed_i, options={**opts, "reset_mask": mask})
+                self.reset_infos[i] = unbatch_infos(infos, [i])[0]
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """Store the actions for ``step_wait``."""
+        self._actions = actions
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """One step of every robot; same-step autoreset with SB3's info keys (module docstring)."""
+        obs, rewards, terminated, truncated, infos = self.venv.step(self._actions)
+        dones = terminated | truncated
+        out = unbatch_infos(infos, self._rows, self.info_keys)
+        if dones.any():
+            ended = [int(i) for i in np.flatnonzero(dones)]
+            finals = unbatch_infos(infos["final_info"], ended, self.info_keys)
+            resets = unbatch_infos(infos, ended)
+            for i, final, reset_info in zip(ended, finals, resets, strict=True):
+                final["terminal_observation"] = infos["final_obs"][i]
+                final["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+                out[i] = final
+                self.reset_infos[i] = reset_info
+        for i in range(self.num_envs):
+            if not dones[i]:
+                out[i]["TimeLimit.truncated"] = False
+        return obs, rewards.astype(np.float32), dones, out
+
+    def close(self) -> None:
+        """Close the vector env."""
+        self.venv.close()
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """One rgb_array frame per robot (None each without ``render_mode="rgb_array"``)."""
+        if self.render_mode != "rgb_array":
+            return [None] * self.num_envs
+        return list(self.venv.render())
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """``attr_name`` of each robot of ``indices`` (``RobotView``: its own or the shared value)."""
+        return [getattr(self.venv.robots[i], attr_name) for i in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set ``attr_name`` to ``value`` on each robot of ``indices``."""
+        for i in self._get_indices(indices):
+            setattr(self.venv.robots[i], attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        """Call ``method_name`` of each robot of ``indices`` (``RobotView``)."""
+        return [
+            getattr(self.venv.robots[i], method_name)(*method_args, **method_kwargs) for i in self._get_indices(indices)
+        ]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        """False for every robot: no Gymnasium wrapper sits between SB3 and the batch."""
+        return [False for _ in self._get_indices(indices)]

@@ -1,0 +1,288 @@
+"""The batched vector env and its SB3 adapter: the same bits as N single envs, one compiled call per step."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import viscobal_env  # noqa: F401  (registers the ids)
+from viscobal_env import env_kernels as ek
+from viscobal_env.biped_env import GIVE_UP_REASON
+from viscobal_env.env_core import RobotBatch
+from viscobal_env.sensors import NoiseParams, SensorModel
+from viscobal_env.vector_env import VisoElasticBalanceVectorEnv
+
+ENV_ID = "VisoElasticBalance-v0"
+#: Noise, pushes (early and hard: robots fall within ~0.3 s), a random push direction, a
+#: stiffness range; episodes of 0.3 s, so that robots fall, time out and autoreset in 700 steps.
+RANDOMISED = dict(
+    noise_probability=0.5, push_probability=0.5, random_direction=True, stiffness_range=(0.02, 1.0),
+    push_time_range=(0.005, 0.05), push_force_range=(2000.0, 8000.0), episode_duration=0.3,
+)  # fmt: skip
+
+
+def _actions(steps, n, seed, give_up=()):
+    """Random actions, about the static knee torque for the odd robots (the even ones' knees give way
+    within ~0.25 s); all-NaN rows at the (step, robot) of ``give_up``."""
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-0.3, 0.3, (steps, n, 4)).astype(np.float32)
+    actions[:, 1::2, 1::2] -= np.float32(0.14)
+    for t, i in give_up:
+        actions[t, i] = np.nan
+    return actions
+
+
+def _singles_next_step(kwargs, seeds, actions):
+    """N single envs (``gym.make``) driven as a NEXT_STEP vector env: the reference trajectories."""
+    envs = [gym.make(ENV_ID, **kwargs) for _ in seeds]
+    first = [env.reset(seed=s) for env, s in zip(envs, seeds, strict=True)]
+    records, ended = [], [False] * len(envs)
+    for acts in actions:
+        row = []
+        for i, env in enumerate(envs):
+            if ended[i]:
+                obs, info = env.reset()
+                row.append(("reset", obs, 0.0, False, False, info))
+                ended[i] = False
+            else:
+                obs, reward, terminated, truncated, info = env.step(acts[i])
+                row.append(("step", obs, reward, terminated, truncated, info))
+                ended[i] = terminated or truncated
+        records.append(row)
+    return first, records
+
+
+def _assert_same(value, batched, where):
+    """A single env's info value equals the vector info's entry, with the same type and bits."""
+    if isinstance(value, np.ndarray):
+        assert batched.dtype == value.dtype and np.array_equal(batched, value), (where, value, batched)
+    elif value is None or isinstance(value, (str, dict)):
+        assert batched == value, (where, value, batched)
+    else:
+        assert type(batched.item()) is type(value) and batched.item() == value, (where, value, batched)
+
+
+_FINAL = ("final_obs", "final_info")  # the SAME_STEP extras, checked on their own
+
+
+def _assert_info_row(single: dict, infos: dict, i: int, where) -> None:
+    """The single env's info equals robot i's entries of the vector info (and its keys are exactly those masked)."""
+    masked = {key for key in infos if not key.startswith("_") and key not in _FINAL and infos[f"_{key}"][i]}
+    assert masked == set(single), (where, masked ^ set(single))
+    for key, value in single.items():
+        if isinstance(value, dict):  # factors: one array per factor
+            for name, v in value.items():
+                assert infos[key][f"_{name}"][i], (where, name)
+                _assert_same(v, infos[key][name][i], (*where, name))
+        else:
+            _assert_same(value, infos[key][i], (*where, key))
+
+
+@pytest.mark.parametrize("policy_period", [1, 3])
+def test_the_batch_is_bit_identical_to_single_envs_across_autoresets(policy_period):
+    kwargs = {**RANDOMISED, "policy_period": policy_period}
+    seeds = [11, 12, 13, 14]
+    steps = 700 if policy_period == 1 else 240
+    actions = _actions(steps, len(seeds), seed=policy_period, give_up=[(7, 1), (40, 3)])
+    first, records = _singles_next_step(kwargs, seeds, actions)
+
+    venv = gym.make_vec(ENV_ID, num_envs=4, vectorization_mode="vector_entry_point", **kwargs)
+    assert isinstance(venv, VisoElasticBalanceVectorEnv)
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP and venv.max_episode_steps == 6000
+    obs, infos = venv.reset(seed=seeds)
+    for i, (o, info) in enumerate(first):
+        assert np.array_equal(obs[i], o)
+        _assert_info_row(info, infos, i, ("reset", i))
+    counts = {"step": 0, "reset": 0, "terminated": 0, "truncated": 0, "noisy": 0, "pushed": 0, "gave_up": 0}
+    for t, acts in enumerate(actions):
+        obs, rewards, terminated, truncated, infos = venv.step(acts)
+        assert obs.dtype == np.float32 and rewards.dtype == np.float64 and terminated.dtype == np.bool_
+        for i, (kind, o, r, te, tr, info) in enumerate(records[t]):
+            assert np.array_equal(obs[i], o), (t, i)
+            assert rewards[i] == r and terminated[i] == te and truncated[i] == tr, (t, i, rewards[i], r)
+            _assert_info_row(info, infos, i, (t, i))
+            counts[kind] += 1
+            counts["terminated"] += te
+            counts["truncated"] += tr
+            counts["gave_up"] += info.get("termination_reason") == GIVE_UP_REASON
+            if kind == "reset":
+                counts["noisy"] += info["factors"]["noise"]
+                counts["pushed"] += info["factors"]["push"] is not None
+    # the window covers what it must: falls, time-outs, give-ups, resets, noisy and pushed episodes
+    assert counts["gave_up"] == 2 and counts["terminated"] >= 4 and counts["truncated"] >= 2, counts
+    assert counts["reset"] >= 6 and counts["noisy"] >= 2 and counts["pushed"] >= 2, counts
+
+
+def test_same_step_autoreset_reports_the_final_observation_and_info():
+    seeds = [3, 4, 5]
+    actions = _actions(400, 3, seed=9)
+    envs = [gym.make(ENV_ID, **RANDOMISED) for _ in seeds]
+    for env, s in zip(envs, seeds, strict=True):
+        env.reset(seed=s)
+    venv = VisoElasticBalanceVectorEnv(3, autoreset_mode="SameStep", max_episode_steps=6000, **RANDOMISED)
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    venv.reset(seed=seeds)
+    ends = 0
+    for t, acts in enumerate(actions):
+        obs, rewards, terminated, truncated, infos = venv.step(acts)
+        for i, env in enumerate(envs):
+            o, r, te, tr, info = env.step(acts[i])
+            assert rewards[i] == r and terminated[i] == te and truncated[i] == tr, (t, i)
+            if te or tr:  # reset in the same step: the final observation and info are kept aside
+                ends += 1
+                assert infos["_final_obs"][i] and np.array_equal(infos["final_obs"][i], o)
+                _assert_info_row(info, infos["final_info"], i, ("final", t, i))
+                o, info = env.reset()
+            else:
+                assert not infos.get("_final_obs", np.zeros(3, bool))[i]
+            assert np.array_equal(obs[i], o), (t, i)
+            _assert_info_row(info, infos, i, (t, i))
+    assert ends >= 3
+
+
+def test_seeding_an_int_seeds_robot_i_with_seed_plus_i_and_is_deterministic():
+    a = VisoElasticBalanceVectorEnv(3, **RANDOMISED)
+    b = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point", **RANDOMISED)
+    obs_a, info_a = a.reset(seed=20)
+    obs_b, _ = b.reset(seed=[20, 21, 22])
+    single = gym.make(ENV_ID, **RANDOMISED)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    np.testing.assert_array_equal(obs_a[2], single.reset(seed=22)[0])
+    assert a.np_random_seed == (20, 21, 22)
+    actions = _actions(80, 3, seed=1)
+    for acts in actions:
+        ra, rb = a.step(acts), b.step(acts)
+        for x, y in zip(ra[:4], rb[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+    c = VisoElasticBalanceVectorEnv(3, **RANDOMISED)
+    assert not np.array_equal(c.reset(seed=21)[0], obs_a)
+    stiffness = info_a["factors"]["stiffness"]
+    assert len(set(stiffness.tolist())) == 3  # each robot draws its own factors
+
+
+def test_reset_mask_disabled_autoreset_and_bad_actions():
+    venv = VisoElasticBalanceVectorEnv(
+        2, autoreset_mode=AutoresetMode.DISABLED, scenario="soft", episode_duration=0.005
+    )
+    with pytest.raises(RuntimeError, match="call reset"):
+        venv.step(np.zeros((2, 4)))
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"actions\[1\] must be finite"):
+        venv.step(np.array([[0, 0, 0, 0], [np.nan, 0, 0, 0]]))
+    with pytest.raises(ValueError, match=r"shape \(2, 4\)"):
+        venv.step(np.zeros((3, 4)))
+    with pytest.raises(TypeError, match="real numbers"):
+        venv.step(np.zeros((2, 4), dtype=complex))
+    for _ in range(4):
+        _, _, terminated, truncated, _ = venv.step(np.zeros((2, 4), dtype=np.int64))
+        assert not (terminated.any() or truncated.any())
+    _, _, _, truncated, infos = venv.step(np.zeros((2, 4)))
+    assert truncated.all() and infos["episode_steps"].tolist() == [5, 5]
+    with pytest.raises(RuntimeError, match=r"robots \[0, 1\] have no episode"):
+        venv.step(np.zeros((2, 4)))
+    obs, infos = venv.reset(options={"reset_mask": np.array([False, True])})
+    assert infos["_factors"].tolist() == [False, True] and infos["factors"]["_stiffness"].tolist() == [False, True]
+    with pytest.raises(RuntimeError, match=r"robots \[0\] have no episode"):
+        venv.step(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="option stiffness"):
+        venv.reset(options={"stiffness": -1.0})
+
+
+def test_the_time_limit_and_robot_attributes():
+    venv = gym.make_vec(
+        ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", max_episode_steps=3, scenario="stiff"
+    )
+    venv.reset(seed=0)
+    for _ in range(3):
+        _, _, terminated, truncated, _ = venv.step(np.zeros((2, 4)))
+    assert truncated.all() and not terminated.any()  # TimeLimit's truncation, as gym.make(..., max_episode_steps=3)
+    assert [f.scenario for f in venv.get_attr("factors")] == ["stiff", "stiff"]
+    assert venv.get_attr("observation_space")[0] == venv.single_observation_space
+    venv.set_attr("tag", ["a", "b"])
+    assert venv.get_attr("tag") == ("a", "b") and not hasattr(venv, "tag")
+    assert venv.call("policy_period") == (1, 1)
+
+
+def test_rgb_array_frames_per_robot():
+    venv = VisoElasticBalanceVectorEnv(2, render_mode="rgb_array", scenario="soft")
+    venv.reset(seed=0)
+    frames = venv.render()
+    single = gym.make(ENV_ID, render_mode="rgb_array", scenario="soft")
+    single.reset(seed=1)
+    assert len(frames) == 2 and frames[0].shape == (480, 480, 3)
+    np.testing.assert_array_equal(frames[1], single.render())
+    venv.close()
+
+
+def test_the_compiled_noisy_observation_is_the_sensor_model():
+    rng = np.random.default_rng(0)
+    core = RobotBatch(1, noise_probability=1.0, noise_scale_range=(0.5, 2.0))
+    for seed in range(5):
+        core.reset_robot(0, np.random.default_rng(seed), {})
+        for _ in range(rng.integers(1, 30)):
+            core.actions[0] = rng.uniform(-0.2, 0.2, 4) - np.array([0, 0.14, 0, 0.14])
+            core.run(core.all_robots)
+        sensor = SensorModel(
+            NoiseParams(scale=core.factors[0].noise_scale), core.model, core.simulator(0).config.stiffness
+        )
+        x = core.x[0]
+        q, v, f, df = x[0:8], x[8:15], x[15:19], x[19:23]
+        normals = rng.standard_normal(11)
+        obs = np.zeros(23)
+        w = core.work[0]
+        ek.env_noisy_observation(
+            core.model.packed, x, w[ek.W_NOISE : ek.W_NOISE + ek.NOISE_PARAMS_SIZE], normals, w[ek.W_LOG10_ALPHA], obs
+        )
+        meas = sensor.measure(0.0, q, v, f, df, _Replay(normals))
+        expected = np.concatenate(
+            [meas.q[4:], meas.q[0:2], [np.arctan2(meas.q[3], meas.q[2])], meas.v, meas.f, meas.df]
+        )
+        np.testing.assert_array_equal(obs[:22], expected)
+
+
+class _Replay:
+    """A generator stand-in returning given standard normals."""
+
+    def __init__(self, normals):
+        self.normals = normals
+
+    def standard_normal(self, n):
+        assert n == 11
+        return self.normals.copy()
+
+
+def test_sb3_adapter_learns_and_normalises():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from agents.sb3_vec_env import SB3VecEnv
+
+    venv = SB3VecEnv(4, scenario="soft", action_mode="torque_offset", episode_duration=0.05)
+    venv.seed(7)
+    obs = venv.reset()
+    assert obs.shape == (4, 23) and venv.reset_infos[2]["factors"]["scenario"] == "soft"
+    terminal = 0
+    for _ in range(60):
+        obs, rewards, dones, infos = venv.step(np.zeros((4, 4), dtype=np.float32))
+        assert rewards.dtype == np.float32 and dones.dtype == np.bool_ and len(infos) == 4
+        for i in np.flatnonzero(dones):
+            terminal += 1
+            assert infos[i]["terminal_observation"].shape == (23,) and infos[i]["TimeLimit.truncated"]
+            assert infos[i]["episode_steps"] == 50 and "factors" in venv.reset_infos[i]
+    assert terminal == 4
+    # the seeds are used once, as SB3's VecEnvs do: robot i of seed 7 is the single env of seed 7 + i
+    venv.seed(7)
+    first = venv.reset()
+    single = gym.make(ENV_ID, scenario="soft", action_mode="torque_offset", episode_duration=0.05)
+    np.testing.assert_array_equal(first[3], single.reset(seed=10)[0])
+    assert venv.get_attr("policy_period") == [1] * 4 and venv.env_is_wrapped(gym.Wrapper) == [False] * 4
+    assert [f.scenario for f in venv.get_attr("factors", indices=[0, 1])] == ["soft", "soft"]
+    assert venv.env_method("get_wrapper_attr", "policy_period", indices=[0, 2]) == [1, 1]
+    venv.set_attr("tag", 5, indices=[1])
+    assert venv.get_attr("tag", indices=1) == [5]
+
+    norm = VecNormalize(VecMonitor(venv), norm_reward=True)
+    model = PPO("MlpPolicy", norm, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model.learn(256)
+    assert model.num_timesteps >= 256 and norm.obs_rms.count > 256
+    norm.close()

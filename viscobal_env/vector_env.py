@@ -1,0 +1,408 @@
+"""``VisoElasticBalance-v0`` as a batched Gymnasium ``VectorEnv``: N robots, one compiled call per step.
+
+``VisoElasticBalanceVectorEnv(num_envs, **env_kwargs)`` runs N robots of the single env
+(``biped_env.VisoElasticBalanceEnv``, same keyword arguments) in the rows of (N, ...) arrays of
+the shared core ``env_core.RobotBatch``: a vector step is one compiled call
+(``env_kernels.env_batch_step``) that runs every robot's whole policy period (the 1 kHz inner
+loop, physics, costs, checks, reward, observation), whatever N. Robot i is exactly the single
+env reset with robot i's seed and fed robot i's actions: same randomisation (its own
+``Randomization.draw`` with its own generator), noise, action map, policy period, rewards,
+costs, termination, truncation and info -- the same bits (``tests/test_vector_env.py``).
+
+Registered as the vector entry point of ``VisoElasticBalance-v0`` (and its alias), so
+``gym.make_vec("VisoElasticBalance-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+(the default mode of ``make_vec`` for this id) returns it, with ``max_episode_steps`` = 6000 as
+``gym.make``'s ``TimeLimit`` (constructed directly the default is None: no limit besides
+``episode_duration``, as the unwrapped single env).
+
+Seeding: ``reset(seed=s)`` seeds robot i with s + i, ``reset(seed=[s0, s1, ...])`` each with
+its own (None: keep the robot's generator), as Gymnasium's ``SyncVectorEnv`` does.
+
+Autoreset (``metadata["autoreset_mode"]``, the ``autoreset_mode`` argument):
+
+- ``NEXT_STEP`` (default, Gymnasium's default): the step after a robot's episode ended resets
+  it (with its generator, no options) and returns its first observation, reward 0, not
+  terminated, not truncated and its reset info (``factors``); its action is ignored.
+- ``SAME_STEP``: the ending step resets the robot at once; ``info["final_obs"]`` and
+  ``info["final_info"]`` (with ``_final_obs``/``_final_info`` masks) hold the last observation
+  and info of the episode, the top-level info its reset info (SB3's convention, used by
+  ``agents.sb3_vec_env.SB3VecEnv``).
+- ``DISABLED``: ended robots stay ended; reset them with ``reset(options={"reset_mask": mask})``
+  (stepping one before raises ``RuntimeError``).
+
+Info: Gymnasium's vector convention, a dict of arrays over robots with a boolean ``_key`` mask
+per key: the single env's keys (``com`` ... ``time`` for every robot that stepped or was reset,
+the reward terms, ``action_clipped``, ``diverged``, ``fell``, ``termination_reason`` (object
+array), ``episode_state_cost``, ``episode_snap_cost``, ``episode_steps`` for the robots that
+stepped) and, for the robots reset, ``factors``: a dict of arrays per factor (``push`` and the
+strings as object arrays) with its own masks.
+
+Actions: an (N, 4) array of real numbers (any real dtype), each row as the single env's action;
+an all-NaN row is that robot's give-up signal (its episode terminates without stepping), a row
+with some non-finite entries raises ``ValueError`` before any robot steps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from viscobal_env import env_kernels as ek
+from viscobal_env import validation
+from viscobal_env.env_core import RobotBatch
+from viscobal_env.errors import ConfigError
+from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBSERVATION_STRUCTURE, TORQUE_LIMITS
+from viscobal_env.randomization import check_options
+
+
+class RobotView:
+    """Robot i of a vector env seen as a sub-env: its own attributes, the shared ones by delegation.
+
+    ``factors``, ``np_random`` (settable) and ``np_random_seed`` are the robot's;
+    ``observation_space`` and ``action_space`` the single spaces; ``render()`` its frame;
+    anything else is the vector env's (shared configuration), unless set on this view with
+    ``set_attr`` (then it is this robot's).
+    """
+
+    def __init__(self, venv: VisoElasticBalanceVectorEnv, index: int) -> None:
+        self.__dict__["_venv"] = venv
+        self.__dict__["index"] = index
+
+    @property
+    def factors(self):
+        """This robot's episode factors (``EpisodeFactors``)."""
+        return self._venv.core.factors[self.index]
+
+    @property
+    def np_random(self) -> np.random.Generator:
+        """This robot's generator (created from a random seed if it has none yet)."""
+        return self._venv._robot_rng(self.index)
+
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        self._venv._rngs[self.index] = value
+        self._venv._rng_seeds[self.index] = -1
+
+    @property
+    def np_random_seed(self) -> int | None:
+        """The seed of this robot's generator (-1 if the generator was set directly)."""
+        self._venv._robot_rng(self.index)
+        return self._venv._rng_seeds[self.index]
+
+    @property
+    def observation_space(self) -> spaces.Box:
+        """The single robot's observation space."""
+        return self._venv.single_observation_space
+
+    @property
+    def action_space(self) -> spaces.Box:
+        """The single robot's action space."""
+        return self._venv.single_action_space
+
+    def render(self):
+        """This robot's rgb_array frame (None, with a warning, without a render mode)."""
+        return self._venv._render_robot(self.index)
+
+    def get_wrapper_attr(self, name: str) -> Any:
+        """``getattr`` (a robot has no wrappers)."""
+        return getattr(self, name)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):  # private names (and those looked up while unpickling) are not shared
+            raise AttributeError(name)
+        return getattr(self._venv, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if isinstance(getattr(type(self), name, None), property):
+            object.__setattr__(self, name, value)
+        else:
+            self.__dict__[name] = value
+
+
+class VisoElasticBalanceVectorEnv(VectorEnv):
+    """N robots of ``VisoElasticBalance-v0`` stepped together (module docstring).
+
+    Args:
+        num_envs: the number of robots N >= 1.
+        max_episode_steps: truncate an episode after this many env steps (``gym.make``'s
+            ``TimeLimit``; ``make_vec`` passes the registered 6000), or None.
+        autoreset_mode: ``AutoresetMode`` (or its value): NEXT_STEP (default), SAME_STEP, DISABLED.
+        render_mode: None or "rgb_array" (``render`` returns one frame per robot).
+        frame_skip: control steps per rendered frame, as the single env's (sets ``render_fps``).
+        **env_kwargs: the single env's task arguments (stiffness_range, ..., episode_duration).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        *,
+        max_episode_steps: int | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+        frame_skip: int = 20,
+        **env_kwargs,
+    ) -> None:
+        n = validation.integer("num_envs", num_envs, 1)
+        if max_episode_steps is not None:
+            max_episode_steps = validation.integer("max_episode_steps", max_episode_steps, 1)
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise ConfigError(
+                f"autoreset_mode must be one of {[m.value for m in AutoresetMode]}, got {autoreset_mode!r}"
+            ) from None
+        frame_skip = validation.integer("frame_skip (control steps per rendered frame)", frame_skip, 1)
+        if render_mode is not None:
+            validation.choice("render_mode", render_mode, self.metadata["render_modes"])
+        self.core = core = RobotBatch(n, **env_kwargs)
+        self.num_envs = n
+        self.max_episode_steps = max_episode_steps
+        self.autoreset_mode = mode
+        self.render_mode = render_mode
+        self.frame_skip = frame_skip
+        self.control_period = core.control_period
+        self.metadata = {
+            **self.metadata,
+            "autoreset_mode": mode,
+            "render_fps": int(round(1.0 / (self.control_period * frame_skip))),
+        }
+        self.randomization = core.randomization
+        self.reward = core.reward
+        self.reward_weights = core.reward.weights
+        self.actions = core.actions_map
+        self.policy_period = core.policy_period
+        self.episode_steps = core.episode_steps
+        self.fall = core.fall
+        self.model = core.model
+        self.observation_structure = dict(OBSERVATION_STRUCTURE)
+        self.torque_limits = TORQUE_LIMITS.copy()
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.single_observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, n)
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.robots = [RobotView(self, i) for i in range(n)]
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._rng_seeds: list[int | None] = [None] * n
+        self._needs_reset = np.ones(n, dtype=np.bool_)  # no episode yet, or ended (autoreset pending)
+        self._decisions = np.zeros(n, dtype=np.int64)  # env steps of each episode (the time limit)
+        self._none = core.no_robots
+        self._started = False
+        self._renderer = None
+
+    # ---- seeding ----------------------------------------------------------------------------------
+    def _robot_rng(self, i: int) -> np.random.Generator:
+        if self._rngs[i] is None:
+            self._rngs[i], self._rng_seeds[i] = seeding.np_random()
+        return self._rngs[i]
+
+    @property
+    def np_random(self) -> tuple[np.random.Generator, ...]:
+        """The robots' generators (as ``SyncVectorEnv``: one per sub-env)."""
+        return tuple(self._robot_rng(i) for i in range(self.num_envs))
+
+    @property
+    def np_random_seed(self) -> tuple[int | None, ...]:
+        """The robots' seeds."""
+        return tuple(view.np_random_seed for view in self.robots)
+
+    def _seeds(self, seed) -> list[int | None]:
+        n = self.num_envs
+        if seed is None:
+            return [None] * n
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            return [int(seed) + i for i in range(n)]
+        if not isinstance(seed, Sequence) or isinstance(seed, (str, bytes)):
+            raise ValueError(f"seed must be None, an int or a list of {n} ints/None, got {seed!r}")
+        if len(seed) != n:
+            raise ValueError(
+                f"If seeds are passed as a list the length must match num_envs={n} but got length={len(seed)}."
+            )
+        return [int(s) if isinstance(s, np.integer) else s for s in seed]
+
+    # ---- reset ------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | Sequence[int | None] | None = None, options: Mapping[str, Any] | None = None):
+        """Reset every robot (or those of ``options["reset_mask"]``); returns (obs (N, 23), infos).
+
+        ``options`` (besides ``reset_mask``) are the single env's reset options, the same for
+        every robot reset.
+        """
+        seeds = self._seeds(seed)
+        reset_mask = None
+        if isinstance(options, Mapping) and "reset_mask" in options:
+            options = dict(options)
+            reset_mask = options.pop("reset_mask")
+            n = self.num_envs
+            if not isinstance(reset_mask, np.ndarray):
+                raise TypeError(f"`options['reset_mask']` must be a numpy array, got {type(reset_mask)}")
+            if reset_mask.shape != (n,):
+                raise ValueError(f"`options['reset_mask']` must have shape `({n},)`, got {reset_mask.shape}")
+            if reset_mask.dtype != np.bool_:
+                raise TypeError(f"`options['reset_mask']` must have `dtype=np.bool_`, got {reset_mask.dtype}")
+            if not np.any(reset_mask):
+                raise ValueError(
+                    f"`options['reset_mask']` must contain a boolean array with at least one True value, "
+                    f"got reset_mask={reset_mask}"
+                )
+        checked = check_options(options)
+        mask = self.core.all_robots.copy() if reset_mask is None else reset_mask.copy()
+        for i in np.flatnonzero(mask):
+            i = int(i)
+            if seeds[i] is not None:
+                self._rngs[i], self._rng_seeds[i] = seeding.np_random(seeds[i])
+            self._reset_robot(i, checked)
+        self._started = True
+        return self.core.obs32.copy(), self.core.info_arrays(self._none, self._none, mask)
+
+    def _reset_robot(self, i: int, options: dict[str, Any] | None) -> None:
+        self._needs_reset[i] = True  # until this reset succeeds
+        self.core.reset_robot(i, self._robot_rng(i), options)
+        self._needs_reset[i] = False
+        self._decisions[i] = 0
+
+    # ---- step -------------------------------------------------------------------------------------
+    def _load_actions(self, actions) -> np.ndarray:
+        """Copy ``actions`` into the core's (N, 4) float64 buffer (checked like the single env's)."""
+        n = self.num_envs
+        buf = self.core.actions
+        if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == (n, 4):
+            np.copyto(buf, actions)
+            return buf
+        try:
+            arr = np.asarray(actions)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"actions must be an ({n}, 4) array of joint torques in [-1, 1] ({exc})") from None
+        if arr.dtype.kind not in "fiu":
+            raise TypeError(
+                f"actions must hold real numbers (an ({n}, 4) float array of joint torques in [-1, 1]), "
+                f"got dtype {arr.dtype}"
+            )
+        if arr.shape != (n, 4):
+            raise ValueError(f"actions must have shape ({n}, 4) (joint torques in [-1, 1]), got shape {arr.shape}")
+        np.copyto(buf, arr, casting="unsafe")
+        return buf
+
+    def step(self, actions):
+        """One env step of every robot (module docstring: autoreset, give-up, info)."""
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        core = self.core
+        acts = self._load_actions(actions)
+        pending = self._needs_reset
+        resetting = self._none
+        live = core.all_robots
+        if pending.any():
+            if self.autoreset_mode != AutoresetMode.NEXT_STEP:
+                raise RuntimeError(
+                    f"robots {np.flatnonzero(pending).tolist()} have no episode (ended or never reset): reset them "
+                    "first, e.g. reset(options={'reset_mask': mask})"
+                )
+            resetting = pending.copy()
+            live = ~resetting
+        stepped, gave_up = live, self._none
+        if not np.isfinite(acts).all():
+            finite = np.isfinite(acts).all(axis=1)
+            nan_rows = np.isnan(acts).all(axis=1)
+            bad = live & ~finite & ~nan_rows
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(
+                    f"actions[{i}] must be finite (4 numbers in [-1, 1]; all-NaN is the give-up signal), "
+                    f"got {acts[i].tolist()}"
+                )
+            gave_up = live & nan_rows
+            stepped = live & ~gave_up
+        for i in np.flatnonzero(resetting):  # NEXT_STEP: their actions are ignored
+            self._reset_robot(int(i), None)
+        if stepped is core.all_robots or stepped.any():
+            core.run(stepped)
+        out = core.out
+        rewards = out[:, ek.E_REWARD].copy()
+        terminated = out[:, ek.E_TERMINATED] == 1.0
+        truncated = out[:, ek.E_TRUNCATED] == 1.0
+        if stepped is not core.all_robots:
+            idle = ~stepped
+            rewards[idle] = 0.0
+            terminated[idle] = False
+            truncated[idle] = False
+            if gave_up.any():
+                rewards[gave_up] = -core.reward.fall_penalty
+                terminated[gave_up] = True
+        if live is core.all_robots:
+            self._decisions += 1
+        else:
+            self._decisions[live] += 1
+        if self.max_episode_steps is not None:
+            truncated |= self._decisions >= self.max_episode_steps  # 0 for the robots just reset
+        done = terminated | truncated
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            final_info = core.info_arrays(stepped & done, gave_up & done, self._none)
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(done):
+                final_obs[i] = core.obs32[i].copy()
+            for i in np.flatnonzero(done):
+                self._reset_robot(int(i), None)
+            infos = core.info_arrays(stepped & ~done, gave_up & ~done, done)
+            infos["final_obs"], infos["_final_obs"] = final_obs, done.copy()
+            infos["final_info"], infos["_final_info"] = final_info, done.copy()
+        else:
+            infos = core.info_arrays(stepped, gave_up, resetting)
+            self._needs_reset = done
+        return core.obs32.copy(), rewards, terminated, truncated, infos
+
+    # ---- sub-env access (Gymnasium's call/get_attr/set_attr) ---------------------------------------
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """Call (or read) ``name`` on every robot (``RobotView``); a tuple over robots."""
+        results = []
+        for view in self.robots:
+            attr = getattr(view, name)
+            results.append(attr(*args, **kwargs) if callable(attr) else attr)
+        return tuple(results)
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """``name`` of every robot (``RobotView``)."""
+        return tuple(getattr(view, name) for view in self.robots)
+
+    def set_attr(self, name: str, values: Any) -> None:
+        """Set ``name`` on every robot: one value each (list or tuple of N) or the same for all."""
+        if not isinstance(values, (list, tuple)):
+            values = [values] * self.num_envs
+        if len(values) != self.num_envs:
+            raise ValueError(
+                "Values must be a list or tuple with length equal to the number of environments. "
+                f"Got `{len(values)}` values for {self.num_envs} environments."
+            )
+        for view, value in zip(self.robots, values, strict=True):
+            setattr(view, name, value)
+
+    # ---- rendering ------------------------------------------------------------------------------
+    def _render_robot(self, i: int):
+        if self.render_mode is None:
+            from gymnasium import logger
+
+            logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from viscobal_env.render import BipedRenderer
+
+        if self._renderer is None:
+            self._renderer = BipedRenderer()
+        return self._renderer.frame(self.core.frame_state(i))
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One rgb_array frame per robot (None without a render mode)."""
+        if self.render_mode is None:
+            return self._render_robot(0)
+        return tuple(self._render_robot(i) for i in range(self.num_envs))
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Release the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
