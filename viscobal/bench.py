@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from viscobal.bench_train import TRAIN_SUITE
 from viscobal.bench_vector import bench_sync_vector_env_step_n32, bench_vector_env_step_n32
 from viscobal_env.config import SimConfig
 from viscobal_env.errors import ConfigError
@@ -261,6 +262,7 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
         "sim_startup_cached": bench_sim_startup_cached,
     },
     "grid": {"grid_single_seed_132": bench_grid_single_seed},
+    "train": TRAIN_SUITE,
     "env": {
         "env_step": bench_env_step,
         "env_step_tsid-adm": bench_env_step_tsid_adm,

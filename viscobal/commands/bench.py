@@ -10,7 +10,7 @@ from viscobal_env.errors import ConfigError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``viscobal bench``."""
-    parser.add_argument("suite", choices=("sim", "controllers", "grid", "env"), help="benchmark suite")
+    parser.add_argument("suite", choices=("sim", "controllers", "grid", "env", "train"), help="benchmark suite")
     parser.add_argument("--json", action="store_true", help="print one JSON object per line")
     parser.add_argument("--runs", type=int, default=60, help="repetitions per benchmark (default 60)")
 

@@ -1,0 +1,235 @@
+"""``viscobal train``, the run directory, ``agents.loader`` and rl-zoo3 compatibility (tiny budgets)."""
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import viscobal_env
+from viscobal.cli import build_parser, main
+
+torch.set_num_threads(1)
+
+from agents.loader import LearnedPolicy, load_agent  # noqa: E402  (after the thread setting)
+from train.callbacks import EVAL_SEED_BASE, run_episodes, summarize  # noqa: E402
+from train.hyperparameters import ALGORITHMS, load_hyperparams, read_entry, sha256_of, shipped_file  # noqa: E402
+
+ROOT = Path(__file__).parents[1]
+EPISODE_STEPS = 200
+#: Small PPO: 2 envs x 512 steps per rollout, 2 epochs; short episodes.
+TINY_PPO = [
+    "--n-envs", "2", "--params", "n_steps=512", "batch_size=256", "n_epochs=2",
+    "--env-kwargs", f"max_episode_steps={EPISODE_STEPS}", "--no-progress-bar",
+]  # fmt: skip
+
+
+def _train(out: Path, *extra: str, algo: str = "ppo", timesteps: int = 2048) -> int:
+    return main(["train", algo, "--timesteps", str(timesteps), "--out", str(out), *extra])
+
+
+def _eval_rows(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "eval.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def ppo_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train")
+    assert _train(out, *TINY_PPO, "--eval-freq", "1024", "--eval-episodes", "2") == 0
+    return out / "ppo" / "seed-0"
+
+
+def test_run_dir_holds_model_statistics_card_and_eval_log(ppo_run):
+    for name in ("model.zip", "vecnormalize.pkl", "checkpoints/model_2048_steps.zip",
+                 "checkpoints/model_vecnormalize_2048_steps.pkl", "logs/from-0/progress.csv"):  # fmt: skip
+        assert (ppo_run / name).is_file(), name
+    card = json.loads((ppo_run / "card.json").read_text())
+    assert card["algorithm"] == "ppo" and card["sb3_class"] == "PPO" and card["env_id"] == "VisoElasticBalance-v0"
+    assert card["env_kwargs"] == {"max_episode_steps": EPISODE_STEPS} and card["seed"] == 0
+    assert card["status"] == "complete" and card["total_timesteps"] == 2048 and card["wall_time_s"] > 0
+    hp = card["hyperparams"]
+    assert hp["shipped"] and hp["sha256"] == sha256_of(shipped_file(ALGORITHMS["ppo"]))
+    assert hp["entry"]["n_steps"] == 512 and hp["resolved"]["policy_kwargs"]["log_std_init"] == -3
+    assert set(card["versions"]) >= {"torch", "stable_baselines3", "gymnasium", "numpy"}
+    assert card["command"].startswith("viscobal train ppo --seeds 0 --timesteps 2048 --n-envs 2 ")
+    args = build_parser().parse_args(card["argv"][1:])  # the command is one the CLI accepts
+    assert args.algo == "ppo" and args.seeds == [0] and args.timesteps == 2048
+
+    rows = _eval_rows(ppo_run)
+    assert [r["timesteps"] for r in rows] == [0, 1024, 2048]
+    assert all(a["wall_time_s"] <= b["wall_time_s"] for a, b in zip(rows, rows[1:], strict=False))
+    for row in rows:
+        assert row["mean_state_cost_m"] > 0 and row["mean_snap_cost_m_s4"] > 0
+        assert 0.0 <= row["fall_rate"] <= 1.0 and 0 < row["mean_episode_length"] <= EPISODE_STEPS
+        assert [e["seed"] for e in row["episodes"]] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]  # fixed episodes
+        assert row["fall_rate"] == np.mean([e["terminated"] for e in row["episodes"]])
+    with (ppo_run / "logs/from-0/0.monitor.csv").open() as f:
+        header = next(csv.reader([line for line in f if not line.startswith("#")]))
+    assert header[-2:] == ["episode_state_cost", "episode_snap_cost"]
+
+
+def test_loaded_agent_normalises_like_vecnormalize_and_reproduces_the_last_evaluation(ppo_run):
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    policy = load_agent(ppo_run)
+    assert isinstance(policy, LearnedPolicy) and policy.env_id == "VisoElasticBalance-v0"
+    assert policy.env_kwargs == {"max_episode_steps": EPISODE_STEPS} and policy.card["seed"] == 0
+    env = gym.make(policy.env_id, **policy.env_kwargs)
+    obs, _ = env.reset(seed=3)
+    reference = VecNormalize.load(str(ppo_run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make(policy.env_id)]))
+    reference.training, reference.norm_reward = False, False
+    np.testing.assert_array_equal(policy.normalizer(obs), reference.normalize_obs(obs))
+    assert policy.predict(obs)[0].shape == (4,) and policy.predict(np.stack([obs] * 3))[0].shape == (3, 4)
+    with pytest.raises(ValueError, match="shape"):
+        policy.predict(obs[:5])
+
+    rewards, lengths = evaluate_policy(policy, env, n_eval_episodes=1, return_episode_rewards=True, warn=False)
+    assert len(rewards) == 1 and 0 < lengths[0] <= EPISODE_STEPS
+    last = _eval_rows(ppo_run)[-1]  # the learning curve's last point is what load_agent gives
+    again = summarize(run_episodes(policy, env, [e["seed"] for e in last["episodes"]]))
+    assert again["mean_reward"] == last["mean_reward"] and again["mean_snap_cost_m_s4"] == last["mean_snap_cost_m_s4"]
+    checkpoint = load_agent(ppo_run / "checkpoints" / "model_2048_steps.zip")
+    np.testing.assert_array_equal(checkpoint.predict(obs)[0], policy.predict(obs)[0])
+
+
+def test_resume_continues_the_timestep_count(ppo_run, tmp_path, capsys):
+    out = tmp_path / "copy"
+    shutil.copytree(ppo_run.parents[1], out)
+    run_dir = out / "ppo" / "seed-0"
+    assert _train(out, "--resume", "--n-envs", "4", "--no-progress-bar", timesteps=3072) == 2
+    assert "n_envs = 4 differs from the run's card (2)" in capsys.readouterr().err
+    assert _train(out, *TINY_PPO, timesteps=3072) == 2
+    assert "already holds a run: pass --resume" in capsys.readouterr().err
+
+    assert (
+        _train(out, "--resume", "--eval-freq", "1024", "--eval-episodes", "2", "--no-progress-bar", timesteps=3072) == 0
+    )
+    card = json.loads((run_dir / "card.json").read_text())
+    assert card["total_timesteps"] == 3072 and card["env_kwargs"] == {"max_episode_steps": EPISODE_STEPS}
+    assert [(s["start_timesteps"], s["end_timesteps"]) for s in card["segments"]] == [(0, 2048), (2048, 3072)]
+    assert card["segments"][1]["from_checkpoint"] == "model_2048_steps.zip"
+    assert [r["timesteps"] for r in _eval_rows(run_dir)] == [0, 1024, 2048, 3072]
+    assert (run_dir / "checkpoints" / "model_3072_steps.zip").is_file() and (run_dir / "logs" / "from-2048").is_dir()
+    assert load_agent(run_dir).model.num_timesteps == 3072
+    assert main(["train", "ppo", "--out", str(out), "--resume", "--no-progress-bar"]) == 0  # up to the card's target
+    assert "already at 3072 >= 3072 timesteps; nothing to do" in capsys.readouterr().out
+
+
+def test_same_seed_same_run_other_seed_other_run(ppo_run, tmp_path):
+    args = [*TINY_PPO, "--eval-freq", "1024", "--eval-episodes", "2"]
+    assert _train(tmp_path, *args) == 0 and _train(tmp_path, *args, "--seeds", "1") == 0
+    same, other = tmp_path / "ppo" / "seed-0", tmp_path / "ppo" / "seed-1"
+
+    def monitor(run_dir):  # episode return and length of every training episode (not its wall time)
+        lines = (run_dir / "logs/from-0/1.monitor.csv").read_text().splitlines()[2:]
+        return [line.split(",")[:2] for line in lines]
+
+    assert monitor(same) == monitor(ppo_run) != monitor(other)
+    strip = [{k: v for k, v in row.items() if k != "wall_time_s"} for row in _eval_rows(ppo_run)]
+    assert [{k: v for k, v in row.items() if k != "wall_time_s"} for row in _eval_rows(same)] == strip
+    obs, _ = gym.make("VisoElasticBalance-v0").reset(seed=0)
+    first = load_agent(ppo_run).predict(obs)[0]
+    np.testing.assert_array_equal(load_agent(same).predict(obs)[0], first)
+    assert not np.array_equal(load_agent(other).predict(obs)[0], first)
+
+
+def test_residual_ppo_smoke(tmp_path):
+    args = [*TINY_PPO, "--params", "n_epochs=1", "--eval-freq", "0", "--eval-episodes", "1"]
+    assert _train(tmp_path, *args, algo="residual-ppo", timesteps=1024) == 0
+    run_dir = tmp_path / "residual-ppo" / "seed-0"
+    policy = load_agent(run_dir)
+    assert policy.env_id == viscobal_env.RESIDUAL_ENV_ID and policy.card["total_timesteps"] == 1024
+    rows = _eval_rows(run_dir)
+    assert [r["timesteps"] for r in rows] == [0, 1024] and rows[0]["mean_snap_cost_m_s4"] > 0
+
+
+def test_sac_checkpoints_keep_the_newest_replay_buffer_and_resume(tmp_path):
+    args = ["--params", "learning_starts=100", "buffer_size=2000", "train_freq=64", "gradient_steps=2",
+            "--env-kwargs", f"max_episode_steps={EPISODE_STEPS}", "--checkpoint-freq", "128",
+            "--eval-freq", "0", "--eval-episodes", "1", "--no-progress-bar"]  # fmt: skip
+    seed = ["--seeds", "3"]  # env seeds 3 * 2**32 + ..., beyond 32 bits
+    assert _train(tmp_path, *args, *seed, algo="sac", timesteps=256) == 0
+    assert _train(tmp_path, "--resume", "--no-progress-bar", *seed, algo="sac", timesteps=384) == 0
+    checkpoints = tmp_path / "sac" / "seed-3" / "checkpoints"
+    assert [p.name for p in checkpoints.glob("model_replay_buffer_*")] == ["model_replay_buffer_384_steps.pkl"]
+    policy = load_agent(checkpoints.parent)
+    assert policy.card["sb3_class"] == "SAC" and policy.model.num_timesteps == 384
+    assert policy.model.replay_buffer.size() == 0  # inference only: no 2000-transition buffer
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--env-kwargs", "stiffness_range=[0.1,"], "--env-kwargs stiffness_range: '[0.1,' is not a JSON value"),
+        (["--env-kwargs", "coulomb=published"], "write strings in JSON quotes"),
+        (["--env-kwargs", "{bad json"], "--env-kwargs: '{bad json' is not a JSON object"),
+        (["--env-kwargs", "no_such_option=1"], "does not take these arguments"),
+        (["--env-kwargs", "stiffness_range=[2,1]"], "stiffness_range"),
+        (["--params", "no_such_param=1"], "is not an argument of PPO"),
+        (["--params", 'learning_rate="fast"'], "learning_rate must be a number or 'lin_<number>'"),
+        (["--seeds", "1", "1"], "--seeds lists a seed twice"),
+    ],
+)
+def test_bad_options_fail_before_training(tmp_path, capsys, argv, message):
+    assert _train(tmp_path, *argv, "--no-progress-bar") == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "ppo").exists()
+
+
+def test_unwritable_out_and_syntax_errors_fail_at_parse_time(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert _train(blocker / "sub") == 2
+    assert "--out must be a directory viscobal can write" in capsys.readouterr().err
+    for argv, message in (
+        (["train", "dqn"], "invalid choice: 'dqn'"),
+        (["train", "ppo", "--timesteps", "0"], "argument --timesteps: must be an integer >= 1, got '0'"),
+        (["train", "ppo", "--hyperparams", str(tmp_path / "none.yml")], "no such file"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_hyperparameter_files_key_both_spellings_and_resolve_like_the_zoo():
+    ppo, sac = shipped_file(ALGORITHMS["ppo"]), shipped_file(ALGORITHMS["sac"])
+    assert ppo.is_file() and sac.is_file() and ppo.parent == ROOT / "train" / "hyperparams"
+    for path, ids in (
+        (ppo, ("VisoElasticBalance-v0", "VisoElasticBalanceResidual-v0")),
+        (sac, ("VisoElasticBalance-v0",)),
+    ):
+        for env_id in ids:
+            assert read_entry(path, env_id) == read_entry(path, env_id.replace("Viso", "Visco"))
+    residual = load_hyperparams(ALGORITHMS["residual-ppo"])
+    assert residual.model_kwargs["policy_kwargs"] == {
+        "log_std_init": -2,
+        "net_arch": {"pi": [256, 256], "vf": [256, 256]},
+    }
+    assert residual.model_kwargs["learning_rate"](0.5) == pytest.approx(0.5e-5)  # lin_1e-5 at half-way
+    assert residual.model_kwargs["gamma"] == 0.99 and "use_sde" not in residual.model_kwargs
+    soft = load_hyperparams(ALGORITHMS["sac"])
+    assert soft.normalize == {"norm_obs": True, "norm_reward": False, "gamma": 0.999} and soft.n_envs == 1
+    assert soft.monitor_kwargs == {"info_keywords": ("episode_state_cost", "episode_snap_cost")}
+
+
+def test_rl_zoo3_trains_and_enjoys_with_the_shipped_file(tmp_path):
+    pytest.importorskip(
+        "rl_zoo3", reason='rl_zoo3 is not installed (it is part of the test extra: pip install -e ".[test]")'
+    )
+    common = ["--algo", "ppo", "--env", "VisoElasticBalance-v0", "--gym-packages", "viscobal_env", "--num-threads", "1"]
+    conf = str(shipped_file(ALGORITHMS["ppo"]))
+    train = [sys.executable, "-m", "rl_zoo3.train", *common, "--conf-file", conf, "-n", "2048", "--eval-freq", "-1"]
+    done = subprocess.run([*train, "-f", "logs"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert (tmp_path / "logs/ppo/VisoElasticBalance-v0_1/VisoElasticBalance-v0/vecnormalize.pkl").is_file()
+    enjoy = [sys.executable, "-m", "rl_zoo3.enjoy", *common, "-f", "logs/", "--no-render", "-n", "200"]
+    done = subprocess.run(enjoy, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert "Loading running average" in done.stdout

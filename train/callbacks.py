@@ -1,0 +1,248 @@
+"""The callbacks of ``viscobal train``: evaluation on a fixed episode set, and checkpoints.
+
+``CostEvalCallback`` evaluates the policy every ``eval_freq`` environment steps (total over the
+vectorised envs) on the same ``n_episodes`` episodes each time: episode j resets a fresh
+``gym.make(env_id, **env_kwargs)`` with seed ``EVAL_SEED_BASE + j``, whatever the run, its seed
+or its algorithm (common random numbers: every curve point of every run sees the same grounds,
+pushes and noise). Actions are deterministic; observations are normalised with a frozen snapshot
+of the training ``VecNormalize`` statistics (the ``training=False`` behaviour, through
+``agents.loader.LearnedPolicy``, the object ``load_agent`` returns later), and rewards are the
+env's raw rewards (``norm_reward=False``). Each evaluation appends one JSON line to
+``eval.jsonl`` and logs the same means to the SB3 logger (TensorBoard when installed):
+
+    timesteps, wall_time_s, mean_reward, std_reward, mean_state_cost_m, mean_snap_cost_m_s4,
+    fall_rate, mean_episode_length, and per-episode lists under "episodes"
+
+where ``wall_time_s`` is the training time [s] when the evaluation started (earlier
+evaluations and earlier ``--resume`` segments included), the costs are the env's
+``episode_state_cost`` [m] and ``episode_snap_cost`` [m/s^4] of each episode's last step (over
+the steps it lasted, falls included) and ``fall_rate`` the share of episodes terminated before
+the time limit (a fall, a divergence, or a failed base controller). An evaluation also runs
+at step 0 of a fresh run and at the end of training.
+
+Evaluations and checkpoints fall due when the step count passes a multiple of their frequency
+and run at the start of the next rollout, after the update that used those steps (or at the end
+of training): an evaluation row, a checkpoint and a saved model of the same step count are
+therefore the same policy, and ``timesteps`` is the exact count (a rollout boundary at or just
+past the multiple: PPO collects n_steps x n_envs per rollout, SAC train_freq x n_envs).
+
+``RunCheckpointCallback`` is SB3's ``CheckpointCallback`` (model, ``VecNormalize`` statistics,
+replay buffer) due every ``save_freq`` total timesteps, so checkpoint names
+(``model_<N>_steps.zip``) continue across ``--resume``; only the newest replay buffer is kept.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+
+from agents.loader import LearnedPolicy, ObservationNormalizer
+
+#: Reset seed of evaluation episode j: EVAL_SEED_BASE + j (disjoint from the training envs' seeds).
+EVAL_SEED_BASE = 2**62
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def run_episodes(policy, env, seeds) -> list[dict[str, Any]]:
+    """One deterministic episode of ``policy`` in ``env`` per reset seed; each episode's outcome.
+
+    Returns:
+        one dict per episode: seed, return (sum of raw rewards), length [steps], terminated
+        (ended before the time limit), reason (the env's ``termination_reason``), state_cost_m,
+        snap_cost_m_s4 (from the last step's info; None if the env does not report them).
+    """
+    out = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        start, total, steps = True, 0.0, 0
+        while True:
+            action, _ = policy.predict(obs, episode_start=np.array([start]), deterministic=True)
+            obs, reward, terminated, truncated, info = env.step(action)
+            start, total, steps = False, total + float(reward), steps + 1
+            if terminated or truncated:
+                break
+        out.append(
+            {
+                "seed": int(seed),
+                "return": total,
+                "length": steps,
+                "terminated": bool(terminated),
+                "reason": str(info.get("termination_reason", "")),
+                "state_cost_m": _finite_or_none(info.get("episode_state_cost", math.nan)),
+                "snap_cost_m_s4": _finite_or_none(info.get("episode_snap_cost", math.nan)),
+            }
+        )
+    return out
+
+
+def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Means over the episodes (costs over the episodes that report them; None if none do)."""
+
+    def mean(key: str) -> float | None:
+        values = [e[key] for e in episodes if e[key] is not None]
+        return float(np.mean(values)) if values else None
+
+    returns = np.array([e["return"] for e in episodes])
+    return {
+        "mean_reward": float(returns.mean()),
+        "std_reward": float(returns.std()),
+        "mean_state_cost_m": mean("state_cost_m"),
+        "mean_snap_cost_m_s4": mean("snap_cost_m_s4"),
+        "fall_rate": float(np.mean([e["terminated"] for e in episodes])),
+        "mean_episode_length": float(np.mean([e["length"] for e in episodes])),
+    }
+
+
+class CostEvalCallback(BaseCallback):
+    """Evaluate on fixed seeds every ``eval_freq`` total timesteps; log to ``log_path`` and SB3's logger.
+
+    Args:
+        make_env: builds the evaluation env (``gym.make(env_id, **env_kwargs)``).
+        env_id, env_kwargs: recorded on the evaluated ``LearnedPolicy``.
+        eval_freq: total environment steps between evaluations (0: only at the start and end).
+        n_episodes: episodes per evaluation.
+        log_path: the JSON-lines file, appended to.
+        wall_offset: seconds of training in earlier segments of the run (``--resume``).
+        verbose: 1 prints one line per evaluation.
+    """
+
+    def __init__(
+        self,
+        make_env,
+        env_id: str,
+        env_kwargs: dict[str, Any],
+        eval_freq: int,
+        n_episodes: int,
+        log_path: Path,
+        wall_offset: float = 0.0,
+        verbose: int = 1,
+    ) -> None:
+        super().__init__(verbose)
+        self.make_env = make_env
+        self.env_id = env_id
+        self.env_kwargs = dict(env_kwargs)
+        self.eval_freq = eval_freq
+        self.seeds = [EVAL_SEED_BASE + j for j in range(n_episodes)]
+        self.log_path = Path(log_path)
+        self.wall_offset = wall_offset
+        self.env = None
+        self.last_eval_timesteps: int | None = None
+
+    def _on_training_start(self) -> None:
+        self._t0 = time.perf_counter()
+        self.env = self.make_env()
+        self._next = _next_multiple(self.model.num_timesteps, self.eval_freq)
+        self._due = False
+        if self.model.num_timesteps == 0:
+            self.evaluate()
+
+    def _on_step(self) -> bool:
+        if self._next is not None and self.num_timesteps >= self._next:
+            self._next = _next_multiple(self.num_timesteps, self.eval_freq)
+            self._due = True
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if self._due:
+            self.evaluate()
+
+    def _on_training_end(self) -> None:
+        if self.last_eval_timesteps != self.model.num_timesteps:
+            self.evaluate()
+        self.env.close()
+
+    def evaluate(self) -> dict[str, Any]:
+        """Run the evaluation episodes now, append the row to the log and record it; returns the row."""
+        wall_time = self.wall_offset + time.perf_counter() - self._t0
+        normalizer = ObservationNormalizer.from_vecnormalize(self.model.get_vec_normalize_env())
+        policy = LearnedPolicy(self.model, normalizer, env_id=self.env_id, env_kwargs=self.env_kwargs)
+        episodes = run_episodes(policy, self.env, self.seeds)
+        timesteps = int(self.model.num_timesteps)
+        row = {
+            "timesteps": timesteps,
+            "wall_time_s": round(wall_time, 3),
+            **summarize(episodes),
+            "episodes": episodes,
+        }
+        with self.log_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        for key in ("mean_reward", "mean_state_cost_m", "mean_snap_cost_m_s4", "fall_rate", "mean_episode_length"):
+            if row[key] is not None:
+                self.logger.record(f"eval/{key}", row[key])
+        self.logger.record("time/wall_time_s", row["wall_time_s"])
+        self.logger.dump(timesteps)
+        self.last_eval_timesteps = timesteps
+        self._due = False
+        if self.verbose:
+            state, snap = row["mean_state_cost_m"], row["mean_snap_cost_m_s4"]
+            print(
+                f"eval at {row['timesteps']} steps ({row['wall_time_s']:.0f} s): reward {row['mean_reward']:.1f}, "
+                f"state cost {state if state is None else f'{state:.4g}'} m, "
+                f"snap cost {snap if snap is None else f'{snap:.4g}'} m/s^4, "
+                f"falls {row['fall_rate']:.0%}, length {row['mean_episode_length']:.0f} steps",
+                flush=True,
+            )
+        return row
+
+
+class RunCheckpointCallback(CheckpointCallback):
+    """SB3's ``CheckpointCallback`` every ``save_freq`` total timesteps, keeping the newest replay buffer only.
+
+    Args:
+        save_freq: total environment steps between checkpoints (0: only when ``save`` is called).
+        save_path: the checkpoint directory; files ``model_<N>_steps.zip``,
+            ``model_vecnormalize_<N>_steps.pkl``, ``model_replay_buffer_<N>_steps.pkl`` (off-policy).
+        on_save: called after each checkpoint (``viscobal train`` rewrites the card there).
+    """
+
+    def __init__(self, save_freq: int, save_path: Path, on_save=None) -> None:
+        super().__init__(
+            save_freq=1, save_path=str(save_path), name_prefix="model", save_replay_buffer=True, save_vecnormalize=True
+        )
+        self.every = save_freq
+        self.on_save = on_save
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        self._next = _next_multiple(self.model.num_timesteps, self.every)
+        self._due = False
+
+    def _on_step(self) -> bool:
+        if self._next is not None and self.num_timesteps >= self._next:
+            self._next = _next_multiple(self.num_timesteps, self.every)
+            self._due = True
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if self._due:
+            self.save()
+
+    def save(self) -> None:
+        """Write a checkpoint at the model's current timestep count."""
+        self.num_timesteps = self.model.num_timesteps
+        super()._on_step()  # save_freq = 1: always saves
+        self._due = False
+        buffers = sorted(Path(self.save_path).glob("model_replay_buffer_*_steps.pkl"), key=checkpoint_steps)
+        for old in buffers[:-1]:
+            old.unlink()
+        if self.on_save is not None:
+            self.on_save()
+
+
+def _next_multiple(timesteps: int, every: int) -> int | None:
+    """The first multiple of ``every`` above ``timesteps``; None if ``every`` is 0 (never)."""
+    return (timesteps // every + 1) * every if every > 0 else None
+
+
+def checkpoint_steps(path: Path) -> int:
+    """N of a checkpoint file ``model_[<kind>_]<N>_steps.<ext>``."""
+    return int(path.name.rsplit("_steps", 1)[0].rsplit("_", 1)[1])

@@ -1,0 +1,455 @@
+"""One training run of ``viscobal train``: settings, seeding, the SB3 loop, the run directory.
+
+A run is (algorithm, seed) in ``<out>/<algo>/seed-<seed>/``::
+
+    card.json                  what was run and how to reproduce it (``write_card``)
+    model.zip                  the model at the end of the latest segment
+    vecnormalize.pkl           its VecNormalize statistics (when the entry normalises)
+    eval.jsonl                 one line per evaluation (``train.callbacks``): the learning curve
+    checkpoints/               model_<N>_steps.zip, model_vecnormalize_<N>_steps.pkl, and for
+                               SAC the newest model_replay_buffer_<N>_steps.pkl
+    logs/from-<N>/             SB3's progress.csv and the training envs' monitor files
+                               (episode return, length, state and snap cost) of the segment
+                               that started at step N
+    tb/                        TensorBoard events, when tensorboard is installed
+
+Seeding, all from the run seed s: SB3's ``set_random_seed(s)`` (Python, NumPy, torch) before
+the model is built, and training env i of segment k (k = 0 for a fresh run, +1 per
+``--resume``) resets first with seed ``s * 2**32 + k * 2**16 + i``, so runs of different seeds
+never share an env stream (SB3's default, seed + i, makes seeds 0 and 1 share 7 of 8 streams
+when n_envs = 8); a resumed segment reseeds the global generators from (s, k).
+Evaluation episodes use their own fixed seeds (``train.callbacks.EVAL_SEED_BASE``). Same
+settings and seed on the same machine and versions give a bit-identical run (``torch`` with
+one thread); a resumed run is not bit-identical to an uninterrupted one (a PPO rollout cut by
+the checkpoint restarts, the generators restart).
+
+Vectorisation: ``DummyVecEnv`` by default. Measured on this project's 2-core machines with the
+shipped PPO settings (n_envs 8): rollout collection took ~240 us per env step with DummyVecEnv
+and ~420 us with SubprocVecEnv, whose pipe round trip per step costs more than the ~35 us env
+step it would parallelise; ``vec_env="subproc"`` remains for expensive env settings.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import platform
+import shlex
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from train.hyperparameters import ALGORITHMS, Algorithm, Hyperparams, describe, load_hyperparams
+from viscobal_env.errors import ConfigError
+
+CARD = "card.json"
+CHECKPOINTS = "checkpoints"
+EVAL_LOG = "eval.jsonl"
+VEC_ENVS = ("dummy", "subproc")
+#: Largest run seed: s * 2**32 + k * 2**16 + i must stay below the evaluation seeds (2**62).
+MAX_SEED = 2**30 - 1
+#: Most training envs and resumed segments a run may have (each indexes 16 bits of the env seed).
+MAX_ENVS = MAX_SEGMENTS = 2**16 - 1
+#: The settings a resumed run must share with its card (those left out are taken from it).
+RESUME_SETTINGS = ("env_kwargs", "n_envs", "hyperparams_file", "params")
+
+
+def env_seed_base(seed: int, segment: int) -> int:
+    """Reset seed of training env 0 of ``segment`` of run ``seed`` (env i adds i)."""
+    return seed * 2**32 + segment * 2**16
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What ``viscobal train`` was asked for one seed; None means "the file's value" (or the card's with resume).
+
+    Attributes:
+        algo: a key of ``train.hyperparameters.ALGORITHMS``.
+        seed: the run seed, in [0, MAX_SEED].
+        out: the output directory; the run lives in ``out/<algo>/seed-<seed>``.
+        timesteps: total environment steps of the run (a resumed run continues up to it; None
+            resumes up to the card's target).
+        env_kwargs: keyword arguments of ``gym.make(env_id, ...)``, ``max_episode_steps`` included.
+        n_envs: training envs.
+        hyperparams: a zoo-format YAML file; None for the shipped one.
+        params: entry keys overridden (``--params``).
+        eval_freq, eval_episodes: evaluation every eval_freq total steps (0: start and end only).
+        checkpoint_freq: checkpoint every so many total steps (0: only at the end).
+        vec_env: "dummy" or "subproc".
+        torch_threads: ``torch.set_num_threads`` of the run.
+        progress_bar: SB3's progress bar (tqdm + rich).
+        resume: continue from the newest checkpoint of the run directory.
+    """
+
+    algo: str
+    seed: int
+    out: Path
+    timesteps: int | None = None
+    env_kwargs: dict[str, Any] | None = None
+    n_envs: int | None = None
+    hyperparams: Path | None = None
+    params: dict[str, Any] | None = None
+    eval_freq: int = 100_000
+    eval_episodes: int = 5
+    checkpoint_freq: int = 500_000
+    vec_env: str = "dummy"
+    torch_threads: int = 1
+    progress_bar: bool = False
+    resume: bool = False
+
+    @property
+    def run_dir(self) -> Path:
+        """``out/<algo>/seed-<seed>``."""
+        return Path(self.out) / self.algo / f"seed-{self.seed}"
+
+
+@dataclass
+class Plan:
+    """A ``RunConfig`` resolved against its hyperparameter file (and, with resume, its card)."""
+
+    config: RunConfig
+    algorithm: Algorithm
+    hyperparams: Hyperparams
+    hyperparams_file: Path | None  # as given (None: shipped), for the card and the command
+    env_kwargs: dict[str, Any]
+    params: dict[str, Any]
+    n_envs: int
+    timesteps: int
+    card: dict[str, Any] | None = None  # the card of the run being resumed
+    checkpoint: Path | None = None  # its newest checkpoint
+    segment: int = 0
+    command: list[str] = field(default_factory=list)
+
+    @property
+    def env_id(self) -> str:
+        """The env id the algorithm trains in."""
+        return self.algorithm.env_id
+
+
+def _newest_checkpoint(run_dir: Path) -> Path | None:
+    from train.callbacks import checkpoint_steps
+
+    models = sorted((run_dir / CHECKPOINTS).glob("model_*_steps.zip"), key=checkpoint_steps)
+    return models[-1] if models else None
+
+
+def _resumed_settings(config: RunConfig) -> tuple[dict[str, Any], Path, int]:
+    """(card, newest checkpoint, next segment) of the run to resume, or ConfigError."""
+    card_path = config.run_dir / CARD
+    if not card_path.is_file():
+        raise ConfigError(f"--resume: {str(config.run_dir)!r} holds no run (no {CARD}); drop --resume to start it")
+    card = json.loads(card_path.read_text())
+    checkpoint = _newest_checkpoint(config.run_dir)
+    if checkpoint is None:
+        raise ConfigError(f"--resume: {str(config.run_dir / CHECKPOINTS)!r} holds no checkpoint to continue from")
+    segment = len(card.get("segments", []))
+    if segment > MAX_SEGMENTS:
+        raise ConfigError(f"--resume: the run already has {segment} segments (at most {MAX_SEGMENTS})")
+    return card, checkpoint, segment
+
+
+def plan(config: RunConfig) -> Plan:
+    """Resolve and check ``config`` before anything runs; ConfigError names what is wrong.
+
+    Checks: the algorithm, the seed range, the hyperparameter file and entry (with ``params``),
+    n_envs, and for a fresh run that the run directory holds no run yet, for ``resume`` that it
+    holds one whose card agrees with every setting given (settings not given come from the card).
+    """
+    if config.algo not in ALGORITHMS:
+        raise ConfigError(f"unknown algorithm {config.algo!r}; valid: {sorted(ALGORITHMS)}")
+    if not 0 <= config.seed <= MAX_SEED:
+        raise ConfigError(f"seed must be in [0, {MAX_SEED}], got {config.seed}")
+    if config.vec_env not in VEC_ENVS:
+        raise ConfigError(f"vec_env must be one of {list(VEC_ENVS)}, got {config.vec_env!r}")
+    algorithm = ALGORITHMS[config.algo]
+    given = {
+        "env_kwargs": config.env_kwargs,
+        "n_envs": config.n_envs,
+        "hyperparams_file": None if config.hyperparams is None else str(Path(config.hyperparams).resolve()),
+        "params": config.params,
+    }
+    card = checkpoint = None
+    segment = 0
+    if config.resume:
+        card, checkpoint, segment = _resumed_settings(config)
+        for key in RESUME_SETTINGS:
+            if given[key] is None:
+                given[key] = card["settings"][key]
+            elif given[key] != card["settings"][key]:
+                raise ConfigError(
+                    f"--resume: {key} = {given[key]!r} differs from the run's card ({card['settings'][key]!r}); "
+                    "leave it out to keep the run's value"
+                )
+    elif (config.run_dir / CARD).exists():
+        raise ConfigError(
+            f"{str(config.run_dir)!r} already holds a run: pass --resume to continue it, or choose another --out"
+        )
+    hyperparams_file = None if given["hyperparams_file"] is None else Path(given["hyperparams_file"])
+    params = dict(given["params"] or {})
+    hp = load_hyperparams(algorithm, hyperparams_file, params)
+    if card is not None and card["hyperparams"]["entry"] != hp.entry:
+        old = card["hyperparams"]["entry"]
+        changed = sorted(k for k in {*old, *hp.entry} if old.get(k) != hp.entry.get(k))
+        raise ConfigError(f"--resume: the entry of {hp.path} changed since the run started (keys {changed})")
+    env_kwargs = dict(hp.env_kwargs if given["env_kwargs"] is None else given["env_kwargs"])
+    n_envs = hp.n_envs if given["n_envs"] is None else given["n_envs"]
+    if not 1 <= n_envs <= MAX_ENVS:
+        raise ConfigError(f"n_envs must be in [1, {MAX_ENVS}], got {n_envs}")
+    if config.timesteps is not None:
+        timesteps = config.timesteps
+    else:
+        timesteps = hp.n_timesteps if card is None else card["target_timesteps"]
+    if timesteps < 1:
+        raise ConfigError(f"timesteps must be >= 1, got {timesteps}")
+    return Plan(
+        config=config,
+        algorithm=algorithm,
+        hyperparams=hp,
+        hyperparams_file=hyperparams_file,
+        env_kwargs=env_kwargs,
+        params=params,
+        n_envs=n_envs,
+        timesteps=timesteps,
+        card=card,
+        checkpoint=checkpoint,
+        segment=segment,
+    )
+
+
+def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
+    """Build (and close) the env once, so that bad env kwargs fail before training; ConfigError names them."""
+    env = make_env(env_id, **env_kwargs)
+    env.close()
+
+
+def make_env(env_id: str, **env_kwargs):
+    """``gym.make(env_id, **env_kwargs)`` with the viscobal ids registered (also in a fresh subprocess).
+
+    ``max_episode_steps`` among the kwargs sets the time limit. An argument the env does not
+    take raises ``ConfigError`` naming it.
+    """
+    import gymnasium as gym
+
+    import viscobal_env  # noqa: F401  (registers the ids)
+
+    try:
+        return gym.make(env_id, **env_kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"--env-kwargs: {env_id} does not take these arguments: {exc}") from None
+
+
+def _vec_env(plan: Plan, monitor_dir: Path):
+    """The training VecEnv (Monitor on each env, the entry's wrapper), not yet normalised."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    hp = plan.hyperparams
+    return make_vec_env(
+        functools.partial(make_env, plan.env_id),
+        n_envs=plan.n_envs,
+        seed=env_seed_base(plan.config.seed, plan.segment),
+        env_kwargs=plan.env_kwargs,
+        monitor_dir=str(monitor_dir),
+        monitor_kwargs=hp.monitor_kwargs,
+        wrapper_class=hp.env_wrapper,
+        vec_env_cls=SubprocVecEnv if plan.config.vec_env == "subproc" else DummyVecEnv,
+    )
+
+
+def tensorboard_available() -> bool:
+    """True when the ``tensorboard`` package SB3's TensorBoard output needs is importable."""
+    import importlib.util
+
+    return importlib.util.find_spec("tensorboard") is not None
+
+
+def _logger(run_dir: Path, segment_dir: Path):
+    from stable_baselines3.common.logger import Logger, make_output_format
+
+    formats = [make_output_format("csv", str(segment_dir))]
+    if tensorboard_available():
+        formats.append(make_output_format("tensorboard", str(run_dir / "tb")))
+    return Logger(folder=str(segment_dir), output_formats=formats)
+
+
+def versions() -> dict[str, str]:
+    """Versions of Python and of the packages that decide a run's numbers."""
+    import gymnasium
+    import numpy
+    import stable_baselines3
+    import torch
+
+    import viscobal_env
+
+    return {
+        "python": platform.python_version(),
+        "viscobal": viscobal_env.__version__,
+        "torch": torch.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": numpy.__version__,
+    }
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[dict[str, Any]]) -> dict[str, Any]:
+    """Write ``card.json`` of the run (atomically) and return it.
+
+    The card holds the algorithm and SB3 class, the hyperparameters (file, its sha256, the entry
+    with the overrides, and the resolved constructor arguments), the env id and kwargs, the seed
+    and env seeding rule, target and reached timesteps, the wall time over all segments, the
+    package versions, the status ("running", "complete", "interrupted"), one record per
+    segment, and ``command``: the ``viscobal train`` command line that reruns it from scratch.
+    """
+    hp = plan.hyperparams
+    card = {
+        "algorithm": plan.algorithm.name,
+        "sb3_class": plan.algorithm.sb3_class,
+        "env_id": plan.env_id,
+        "env_kwargs": plan.env_kwargs,
+        "run_dir": str(plan.config.run_dir.resolve()),
+        "seed": plan.config.seed,
+        "env_seeds": "training env i of segment k resets first with seed * 2**32 + k * 2**16 + i",
+        "n_envs": plan.n_envs,
+        "normalize": hp.normalize,
+        "hyperparams": {
+            "file": str(hp.path),
+            "shipped": plan.hyperparams_file is None,
+            "sha256": hp.sha256,
+            "entry": hp.entry,
+            "resolved": describe(hp.model_kwargs),
+        },
+        "settings": {
+            "env_kwargs": plan.env_kwargs,
+            "n_envs": plan.n_envs,
+            "hyperparams_file": None if plan.hyperparams_file is None else str(plan.hyperparams_file),
+            "params": plan.params,
+        },
+        "target_timesteps": plan.timesteps,
+        "total_timesteps": int(timesteps_done),
+        "wall_time_s": round(sum(s["wall_time_s"] for s in segments), 3),
+        "status": status,
+        "segments": segments,
+        "eval": {"freq": plan.config.eval_freq, "episodes": plan.config.eval_episodes, "log": EVAL_LOG},
+        "vec_env": plan.config.vec_env,
+        "torch_threads": plan.config.torch_threads,
+        "tensorboard": tensorboard_available(),
+        "versions": versions(),
+        "command": shlex.join(plan.command),
+        "argv": plan.command,
+    }
+    _write_json(plan.config.run_dir / CARD, card)
+    return card
+
+
+def _build_model(plan: Plan, venv):
+    """A new model (seeded from the run seed) or the newest checkpoint's (resume), on ``venv``."""
+    import numpy as np
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from train.callbacks import checkpoint_steps
+
+    algorithm = plan.algorithm.sb3()
+    hp = plan.hyperparams
+    base = env_seed_base(plan.config.seed, plan.segment)
+    if plan.checkpoint is None:
+        if hp.normalize is not None:
+            venv = VecNormalize(venv, **hp.normalize)
+        # seed=: SB3 calls set_random_seed(seed) (Python, NumPy, torch) before building the policy
+        model = algorithm(env=venv, seed=plan.config.seed, device="cpu", verbose=0, **hp.model_kwargs)
+    else:
+        steps = checkpoint_steps(plan.checkpoint)
+        if hp.normalize is not None:
+            stats = plan.checkpoint.with_name(f"model_vecnormalize_{steps}_steps.pkl")
+            if not stats.is_file():
+                raise ConfigError(f"--resume: {str(stats)!r} (the statistics of {plan.checkpoint.name}) is missing")
+            venv = VecNormalize.load(str(stats), venv)
+        model = algorithm.load(plan.checkpoint, env=venv, device="cpu")
+        buffer = plan.checkpoint.with_name(f"model_replay_buffer_{steps}_steps.pkl")
+        if hasattr(model, "replay_buffer") and buffer.is_file():
+            model.load_replay_buffer(buffer)
+        generators = int(np.random.SeedSequence([plan.config.seed, plan.segment]).generate_state(1)[0])  # 32 bits
+        set_random_seed(generators)
+        model.action_space.seed(generators)
+    venv.seed(base)  # replaces the seed + i that SB3's constructor/load set (module docstring)
+    return model, venv
+
+
+def _truncate_eval_log(path: Path, timesteps: int) -> None:
+    """Drop the evaluations after ``timesteps`` (made after the checkpoint a resumed run restarts from)."""
+    if path.is_file():
+        rows = [line for line in path.read_text().splitlines() if json.loads(line)["timesteps"] <= timesteps]
+        path.write_text("".join(f"{row}\n" for row in rows))
+
+
+def train_run(plan: Plan) -> dict[str, Any]:
+    """Train (or continue) one run as planned; returns its card.
+
+    Raises:
+        KeyboardInterrupt: after saving a checkpoint and the card (status "interrupted").
+    """
+    import torch
+
+    from train.callbacks import CostEvalCallback, RunCheckpointCallback, checkpoint_steps
+
+    torch.set_num_threads(plan.config.torch_threads)
+    run_dir = plan.config.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    segments = list(plan.card["segments"]) if plan.card else []
+    start_steps = checkpoint_steps(plan.checkpoint) if plan.checkpoint else 0
+    if start_steps >= plan.timesteps:
+        print(f"{run_dir}: already at {start_steps} >= {plan.timesteps} timesteps; nothing to do", flush=True)
+        return plan.card
+    _truncate_eval_log(run_dir / EVAL_LOG, start_steps if plan.checkpoint else -1)  # a fresh run: start anew
+    segment_dir = run_dir / "logs" / f"from-{start_steps}"
+    segment_dir.mkdir(parents=True, exist_ok=True)
+    model, venv = _build_model(plan, _vec_env(plan, segment_dir))
+    model.set_logger(_logger(run_dir, segment_dir))
+    segment = {"start_timesteps": start_steps, "from_checkpoint": plan.checkpoint and plan.checkpoint.name}
+
+    def record(status: str) -> dict[str, Any]:
+        done = {**segment, "end_timesteps": int(model.num_timesteps), "wall_time_s": time.perf_counter() - started}
+        return write_card(plan, status=status, timesteps_done=model.num_timesteps, segments=[*segments, done])
+
+    checkpoints = RunCheckpointCallback(
+        plan.config.checkpoint_freq, run_dir / CHECKPOINTS, on_save=functools.partial(record, "running")
+    )
+    evaluation = CostEvalCallback(
+        functools.partial(make_env, plan.env_id, **plan.env_kwargs),
+        plan.env_id,
+        plan.env_kwargs,
+        plan.config.eval_freq,
+        plan.config.eval_episodes,
+        run_dir / EVAL_LOG,
+        wall_offset=sum(s["wall_time_s"] for s in segments),
+    )
+    record("running")
+    try:
+        model.learn(
+            plan.timesteps - model.num_timesteps,
+            callback=[checkpoints, evaluation],
+            reset_num_timesteps=False,
+            progress_bar=plan.config.progress_bar,
+        )
+    except KeyboardInterrupt:
+        if getattr(checkpoints, "model", None) is not None:  # learn() got as far as starting the callbacks
+            checkpoints.save()
+        record("interrupted")
+        raise
+    finally:
+        venv.close()
+    checkpoints.save()
+    model.save(run_dir / "model.zip")
+    vec_normalize = model.get_vec_normalize_env()
+    if vec_normalize is not None:
+        vec_normalize.save(str(run_dir / "vecnormalize.pkl"))
+    return record("complete")

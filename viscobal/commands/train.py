@@ -1,0 +1,281 @@
+"""``viscobal train ALGO``: train PPO, SAC or residual PPO with Stable-Baselines3, one run per seed.
+
+Each seed is a run directory ``OUT/ALGO/seed-SEED`` (layout in ``train.run``); ``--jobs N``
+runs up to N seeds at once, each as its own ``viscobal train`` process logging to the run's
+``train.log``. Everything is checked before the first run starts: the options, the
+hyperparameter entry with ``--params``, the env kwargs (by building the env once), the run
+directories (a fresh run must not overwrite one; ``--resume`` needs one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from train.hyperparameters import ALGORITHMS
+from viscobal.commands import Command, check_writable_dir
+from viscobal_env.errors import ConfigError
+
+
+def _count(minimum: int):
+    """An argparse type: an integer >= ``minimum``, also written like 5e6."""
+
+    def parse(text: str) -> int:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}") from None
+        if value != int(value) or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
+        return int(value)
+
+    return parse
+
+
+def _existing_file(text: str) -> Path:
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text!r}")
+    return path
+
+
+def parse_kwargs(flag: str, tokens: list[str]) -> dict[str, Any]:
+    """``{"k": v, ...}`` from JSON objects and KEY=VALUE tokens (VALUE parsed as JSON); later keys win.
+
+    Raises:
+        ConfigError: a token that is neither, or a VALUE that is not JSON, naming the key.
+    """
+    out: dict[str, Any] = {}
+    for token in tokens:
+        if token.lstrip().startswith("{"):
+            try:
+                value = json.loads(token)
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"{flag}: {token!r} is not a JSON object ({exc})") from None
+            if not isinstance(value, dict):
+                raise ConfigError(f"{flag}: {token!r} is not a JSON object")
+            out.update(value)
+            continue
+        key, sep, text = token.partition("=")
+        if not sep or not key.isidentifier():
+            raise ConfigError(f"{flag}: expected KEY=VALUE (VALUE in JSON) or a JSON object, got {token!r}")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(
+                f"{flag} {key}: {text!r} is not a JSON value ({exc.msg}); "
+                f"write strings in JSON quotes, e.g. {key}='\"{text}\"'"
+            ) from None
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``viscobal train``."""
+    parser.add_argument(
+        "algo",
+        choices=tuple(ALGORITHMS),
+        help="ppo / sac on VisoElasticBalance-v0; residual-ppo: PPO on VisoElasticBalanceResidual-v0 (a residual "
+        "on TSID-Adm)",
+    )
+    parser.add_argument(
+        "--env-kwargs",
+        nargs="+",
+        action="extend",
+        metavar="KEY=VALUE",
+        help="env keyword arguments: KEY=VALUE with VALUE in JSON (e.g. stiffness_range=[0.1,1] "
+        "max_episode_steps=2000) or one JSON object; replaces the file's env_kwargs (rl-zoo3's rule)",
+    )
+    parser.add_argument(
+        "--params",
+        nargs="+",
+        action="extend",
+        metavar="KEY=VALUE",
+        help="override hyperparameter entry keys, same syntax (e.g. n_steps=512 learning_rate='\"lin_1e-4\"')",
+    )
+    parser.add_argument("--timesteps", type=_count(1), help="total env steps per run (default: the file's n_timesteps)")
+    parser.add_argument("--seeds", type=_count(0), nargs="+", default=[0], help="run seeds, one run each (default 0)")
+    parser.add_argument("--jobs", type=_count(1), default=1, help="seeds run at once, one process each (default 1)")
+    parser.add_argument("--n-envs", type=_count(1), help="training envs per run (default: the file's n_envs)")
+    parser.add_argument(
+        "--out", default="runs/train", help="output directory; runs go to OUT/ALGO/seed-SEED (default runs/train)"
+    )
+    parser.add_argument(
+        "--hyperparams",
+        type=_existing_file,
+        metavar="FILE",
+        help="rl-zoo3 YAML hyperparameter file (default: the shipped train/hyperparams/ppo.yml or sac.yml)",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue each run from its newest checkpoint (model, VecNormalize statistics, replay buffer, "
+        "timestep count) up to --timesteps; settings left out are taken from its card.json",
+    )
+    parser.add_argument(
+        "--eval-freq",
+        type=_count(0),
+        default=100_000,
+        help="evaluate every so many total env steps, and at the start and end (0: start and end only; default 100000)",
+    )
+    parser.add_argument(
+        "--eval-episodes", type=_count(1), default=5, help="episodes per evaluation, fixed seeds (default 5)"
+    )
+    parser.add_argument(
+        "--checkpoint-freq",
+        type=_count(0),
+        default=500_000,
+        help="checkpoint every so many total env steps, and at the end (0: end only; default 500000)",
+    )
+    parser.add_argument(
+        "--vec-env",
+        choices=("dummy", "subproc"),
+        default="dummy",
+        help="SB3 DummyVecEnv (default: faster for this env on 2 cores, measured) or SubprocVecEnv",
+    )
+    parser.add_argument(
+        "--torch-threads",
+        type=_count(1),
+        default=1,
+        help="torch threads per run (default 1: on 2 shared cores torch's default thread count made PPO "
+        "2.4-10x slower, its threads waiting on each other)",
+    )
+    parser.add_argument(
+        "--progress-bar",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="SB3's progress bar (needs tqdm and rich; default: on for one job on a terminal)",
+    )
+    parser.epilog = (
+        "Each run writes model.zip, vecnormalize.pkl, card.json (settings, versions, the command that reruns it), "
+        "eval.jsonl (mean reward, state cost [m], snap cost [m/s^4], fall rate, episode length per evaluation), "
+        "checkpoints/ and logs/ (SB3 progress.csv, monitor files); TensorBoard events in tb/ when tensorboard is "
+        "installed (the rl extra), otherwise CSV and JSON lines only."
+    )
+
+
+def train_argv(plan, *, resume: bool = False) -> list[str]:
+    """The ``viscobal train`` command line of one planned run (every result-deciding setting spelled out)."""
+    c = plan.config
+    argv = ["viscobal", "train", c.algo, "--seeds", str(c.seed), "--timesteps", str(plan.timesteps)]
+    argv += ["--n-envs", str(plan.n_envs)]
+    if plan.env_kwargs or plan.hyperparams.env_kwargs:  # {} must be spelled out when it replaces the file's
+        argv += ["--env-kwargs", json.dumps(plan.env_kwargs)]
+    if plan.hyperparams_file is not None:
+        argv += ["--hyperparams", str(plan.hyperparams_file)]
+    if plan.params:
+        argv += ["--params", json.dumps(plan.params)]
+    argv += ["--eval-freq", str(c.eval_freq), "--eval-episodes", str(c.eval_episodes)]
+    argv += ["--checkpoint-freq", str(c.checkpoint_freq), "--vec-env", c.vec_env]
+    argv += ["--torch-threads", str(c.torch_threads), "--out", str(c.out)]
+    return argv + (["--resume"] if resume else [])
+
+
+def _progress_bar(args: argparse.Namespace) -> bool:
+    available = all(importlib.util.find_spec(m) is not None for m in ("tqdm", "rich"))
+    if args.progress_bar is None:
+        return available and args.jobs == 1 and sys.stdout.isatty()
+    if args.progress_bar and not available:
+        raise ConfigError('--progress-bar needs tqdm and rich: pip install -e ".[rl]"')
+    if args.progress_bar and args.jobs > 1:
+        raise ConfigError("--progress-bar shows one run: it cannot be combined with --jobs > 1")
+    return args.progress_bar
+
+
+def _plans(args: argparse.Namespace) -> list:
+    from train.run import RunConfig, check_env_kwargs, plan
+
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ConfigError(f"--seeds lists a seed twice: {args.seeds}")
+    out = Path(args.out)
+    check_writable_dir("--out", out)
+    env_kwargs = None if args.env_kwargs is None else parse_kwargs("--env-kwargs", args.env_kwargs)
+    params = None if args.params is None else parse_kwargs("--params", args.params)
+    progress_bar = _progress_bar(args)
+    plans = []
+    for seed in args.seeds:
+        config = RunConfig(
+            algo=args.algo, seed=seed, out=out, timesteps=args.timesteps, env_kwargs=env_kwargs,
+            n_envs=args.n_envs, hyperparams=args.hyperparams, params=params, eval_freq=args.eval_freq,
+            eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq, vec_env=args.vec_env,
+            torch_threads=args.torch_threads, progress_bar=progress_bar, resume=args.resume,
+        )  # fmt: skip
+        p = plan(config)
+        p.command = train_argv(p)
+        plans.append(p)
+    checked = []
+    for p in plans:
+        if (p.env_id, p.env_kwargs) not in checked:
+            check_env_kwargs(p.env_id, p.env_kwargs)
+            checked.append((p.env_id, p.env_kwargs))
+    return plans
+
+
+def _summary(card: dict[str, Any]) -> str:
+    line = f"{card['algorithm']} seed {card['seed']}: {card['total_timesteps']} steps, {card['wall_time_s']:.0f} s"
+    return f"{line}, {card['status']}"
+
+
+def _run_parallel(plans: list, jobs: int) -> int:
+    """Each plan as a ``viscobal train`` child process, ``jobs`` at a time; 0 if all succeed."""
+    waiting = list(plans)
+    running: dict[subprocess.Popen, Any] = {}
+    failed = 0
+    try:
+        while waiting or running:
+            while waiting and len(running) < jobs:
+                p = waiting.pop(0)
+                p.config.run_dir.mkdir(parents=True, exist_ok=True)
+                log = (p.config.run_dir / "train.log").open("a")
+                argv = [sys.executable, "-m", "viscobal.cli", *train_argv(p, resume=p.config.resume)[1:]]
+                child = subprocess.Popen([*argv, "--no-progress-bar"], stdout=log, stderr=subprocess.STDOUT)
+                log.close()
+                running[child] = p
+                print(f"started {p.config.algo} seed {p.config.seed} (pid {child.pid}): {p.config.run_dir}/train.log")
+            child = _wait_any(running)
+            p = running.pop(child)
+            status = "done" if child.returncode == 0 else f"failed (exit status {child.returncode}, see train.log)"
+            failed += child.returncode != 0
+            print(f"{p.config.algo} seed {p.config.seed}: {status}", flush=True)
+    except KeyboardInterrupt:  # the children got the terminal's SIGINT too: they checkpoint and stop
+        for child in running:
+            child.wait()
+        print("interrupted: runs saved a checkpoint; continue with --resume", file=sys.stderr)
+        return 130
+    return 1 if failed else 0
+
+
+def _wait_any(running: dict) -> subprocess.Popen:
+    while True:
+        for child in running:
+            if child.poll() is not None:
+                return child
+        time.sleep(0.2)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Plan every seed's run (all checks), then train them."""
+    import torch
+
+    torch.set_num_threads(args.torch_threads)
+    plans = _plans(args)
+    if args.jobs > 1 and len(plans) > 1:
+        return _run_parallel(plans, args.jobs)
+    from train.run import train_run
+
+    for p in plans:
+        try:
+            card = train_run(p)
+        except KeyboardInterrupt:
+            print(f"interrupted: {p.config.run_dir} saved a checkpoint; continue with --resume", file=sys.stderr)
+            return 130
+        print(f"{_summary(card)} -> {p.config.run_dir}", flush=True)
+    return 0
+
+
+COMMAND = Command("train", "train PPO, SAC or residual PPO (Stable-Baselines3) on the balance env", add_arguments, run)
