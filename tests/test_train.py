@@ -55,7 +55,7 @@ def test_run_dir_holds_model_statistics_card_and_eval_log(ppo_run):
     assert card["status"] == "complete" and card["total_timesteps"] == 2048 and card["wall_time_s"] > 0
     hp = card["hyperparams"]
     assert hp["shipped"] and hp["sha256"] == sha256_of(shipped_file(ALGORITHMS["ppo"]))
-    assert hp["entry"]["n_steps"] == 512 and hp["resolved"]["policy_kwargs"]["log_std_init"] == -3
+    assert hp["entry"]["n_steps"] == 512 and hp["resolved"]["policy_kwargs"]["log_std_init"] == -1.0
     assert set(card["versions"]) >= {"torch", "stable_baselines3", "gymnasium", "numpy"}
     assert card["command"].startswith("viscobal train ppo --seeds 0 --timesteps 2048 --n-envs 2 ")
     args = build_parser().parse_args(card["argv"][1:])  # the command is one the CLI accepts

@@ -3,60 +3,54 @@
 # --gym-packages viscobal_env --conf-file <this file>`, so a zoo run and a viscobal run use the
 # same settings).
 #
-# Starting points: the zoo's tuned gSDE entries for PyBullet locomotion (HalfCheetahBulletEnv-v0
-# &pybullet-defaults: lr 3e-5, ReLU, ortho_init False, net_arch 256x256, use_sde) and its
-# Hopper-v4 entry (gamma 0.999, normalize). No value here was tuned by a full training run; they
-# are reasoned choices, justified below, with a few short measurements on this env (80k-step
-# runs, one seed: enough to see PPO's update statistics, not final performance). No
-# env_wrapper: the time limit is a truncation, which SB3 bootstraps, so no TimeFeatureWrapper.
+# Starting point: the zoo's Hopper-v4 entry (normalize, 8 envs); the values below are reasoned
+# choices checked by the short runs quoted with them (one seed each: a smoke measurement, not a
+# tuning study). No env_wrapper: the time limit is a truncation, which SB3 bootstraps.
 
-# --- from scratch: 4 joint torques every 1 ms (the env's default policy_period = 1) -----------
-# Time-based settings (gamma, gae_lambda, n_steps, sde_sample_freq) assume that 1 ms policy
-# step; env kwargs that make the policy act less often need them scaled (--params).
+# --- from scratch: joint targets every 10 ms -----------------------------------------------
+# Measured (one seed, `viscobal train ppo` with this entry, 300k steps in 174 s on 2 cores):
+# evaluation falls 80 % -> 0 % by 150k steps on the training distribution (stiffness
+# log-uniform over [0.01, 1]), state cost 1.9 mm at 300k; on medium ground 20/20 episodes stand
+# 6 s (state cost 1.8 mm) -- but the snap cost stays at 1e4-1e5 m/s^4, 10-1000x the paper's
+# controllers. The first version of this entry (raw torques every 1 ms, gSDE, lr 3e-5) still
+# fell in every evaluation episode after 700k steps; raw 1 kHz torques give no gravity support
+# at a = 0 and 1 kHz exploration noise wrecks the snap cost.
 VisoElasticBalance-v0: &balance
-  # Observations range over ~1e-3 (m) to ~1e5 (N/s): normalise them. Returns reach ~1e3 (a
-  # bounded reward in [0, 1] per step over 1000-step horizons, -100 on a fall): normalise
-  # them too (VecNormalize gets gamma below, as in the zoo).
+  # The env's learning options (viscobal_env/actions.py): actions are joint targets about the
+  # reset posture tracked by the 1 kHz joint PD, a = 0 holds the posture; the agent decides
+  # every 10 ms; the targets are low-passed at 4 Hz before the PD (an 11 Hz cut-off let the
+  # snap cost reach 7e5 m/s^4).
+  env_kwargs:
+    action_mode: joint_targets
+    policy_period: 10
+    action_smoothing: lowpass
+    smoothing_hz: 4.0
+  # Observations range over ~1e-3 (m) to ~1e5 (N/s): normalise them. Returns reach ~6e3 (a
+  # bounded reward in [0, 1] per 1 ms, summed over 10 ms, -100 on a fall): normalise them too
+  # (VecNormalize gets gamma below, as in the zoo).
   normalize: true
-  # 8 envs: one policy forward serves 8 env steps (a forward costs about as much as several
-  # env steps), and 8 decorrelated episodes feed each update. DummyVecEnv (viscobal train's
-  # default): an env step costs ~35 us, less than SubprocVecEnv's pipe round trip.
+  # 8 envs: one policy forward serves 8 env steps, and 8 decorrelated episodes feed each update
   n_envs: 8
-  # 5e6 steps = 5000 s of simulated balancing (~830 full episodes), 5x the zoo's 1e6 for
-  # Hopper (8 ms steps) because our steps are 8x shorter.
-  n_timesteps: !!float 5e6
+  # 5e5 steps of 10 ms = 5000 s of simulated balancing (~830 episodes), ~5 min on 2 cores
+  n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
-  # 1024 steps x 8 envs = 8192 samples (8.2 s of simulated time) per update
-  n_steps: 1024
+  # 256 steps x 8 envs = 2048 samples (20 s of simulated time) per update
+  n_steps: 256
   batch_size: 256
   n_epochs: 10
-  # 1 / (1 - gamma) = 1000 steps = 1 s: the time scale on which a push is recovered or a fall
-  # develops on soft ground; 0.99 would see only 0.1 s ahead.
-  gamma: 0.999
-  # GAE credit window 1 / (1 - gamma lambda) ~ 50 steps = 50 ms
-  gae_lambda: 0.98
-  # The zoo's gSDE value. Measured here: at 3e-4 (SB3's default) every update had approx_kl
-  # 0.5-0.8 and a clip fraction 0.85-0.9; at 3e-5 approx_kl fell to 0.03-0.08 with the same
-  # progress over the first 80k steps (mean episode length 213 -> ~260 steps).
-  learning_rate: !!float 3e-5
+  # 1 / (1 - gamma) = 100 steps of 10 ms = 1 s: the time scale on which a push is recovered or
+  # a fall develops on soft ground
+  gamma: 0.99
+  gae_lambda: 0.95
+  learning_rate: !!float 3e-4
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
   max_grad_norm: 0.5
-  # gSDE: the exploration noise is a linear function of the policy's features with weights
-  # redrawn every sde_sample_freq steps, so between redraws it varies smoothly with the state
-  # instead of being 1 kHz white noise on the torques, which the dynamics filter away (little
-  # exploration) and which is what the snap cost [m/s^4] punishes. Its price, measured: PPO's
-  # clip fraction stays at 0.4-0.65 (0.1-0.3 with plain Gaussian noise), since the action
-  # std moves with the features.
-  use_sde: true
-  # redraw the noise weights every 100 steps = 0.1 s (10 Hz, about the balance bandwidth)
-  sde_sample_freq: 100
-  # log_std_init -3 with ReLU 256x256 features gives an initial action noise std of ~0.2
-  # (measured on this env's normalised observations): ~60 N m at the hips, ~300 N at the
-  # knees, of the order of the static knee load (0.14 of the limit). The zoo's -2 gives ~0.5.
-  policy_kwargs: "dict(log_std_init=-3, ortho_init=False, activation_fn=nn.ReLU,
-                       net_arch=dict(pi=[256, 256], vf=[256, 256]))"
+  # Plain Gaussian noise: held 10 ms and low-passed, it reaches the joints smoothly already
+  use_sde: false
+  # log_std_init -1: std 0.37 of the target range (0.07 rad at the hips, 18 mm at the knees)
+  policy_kwargs: "dict(log_std_init=-1.0, net_arch=dict(pi=[256, 256], vf=[256, 256]))"
   # the paper's two costs of each training episode in monitor.csv (last-step info keys)
   monitor_kwargs: "dict(info_keywords=('episode_state_cost', 'episode_snap_cost'))"
 
