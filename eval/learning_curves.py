@@ -1,0 +1,82 @@
+"""Learning curves from training logs: timesteps vs the paper's costs and the fall rate.
+
+Each run directory of ``viscobal train`` holds ``eval.jsonl``: one row per evaluation (fixed
+seeds, deterministic actions) with ``timesteps``, ``mean_state_cost_m`` (over the episodes
+that stood), ``mean_snap_cost_m_s4`` and ``fall_rate``. For one algorithm, the runs of every
+training seed are drawn together: the mean over seeds and, with two or more seeds, the 95 %
+t-interval of that mean at each evaluation step. Every seed given is drawn; none is dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy import stats  # noqa: E402
+
+PANELS = (
+    ("mean_state_cost_m", "state cost [m]", True),
+    ("mean_snap_cost_m_s4", "snap cost [m/s$^4$]", True),
+    ("fall_rate", "fall rate", False),
+)
+
+
+def read_eval_log(run_dir: str | Path) -> list[dict]:
+    """The rows of ``run_dir/eval.jsonl``, in order."""
+    path = Path(run_dir) / "eval.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def mean_and_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per column of ``values`` (seeds x steps): mean, lower and upper 95 % t-interval of the mean.
+
+    With one seed the interval is the value itself; NaN entries (no standing episode) are left out.
+    """
+    mean = np.nanmean(values, axis=0)
+    counts = np.sum(np.isfinite(values), axis=0)
+    half = np.zeros_like(mean)
+    for j, n in enumerate(counts):
+        if n >= 2:
+            column = values[np.isfinite(values[:, j]), j]
+            half[j] = stats.t.ppf(0.975, n - 1) * np.std(column, ddof=1) / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+def plot_learning_curves(runs: dict[str, list[str | Path]], path: str | Path, *, title: str = "") -> Path:
+    """One figure: a column per quantity, a line (mean over seeds) and band (95 %) per algorithm.
+
+    Args:
+        runs: algorithm label -> its run directories (one per training seed).
+        path: the PNG to write.
+        title: figure title.
+    """
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.4))
+    for label, dirs in runs.items():
+        logs = [read_eval_log(d) for d in dirs]
+        steps = min(len(log) for log in logs)  # seeds evaluated at the same step counts
+        x = np.array([row["timesteps"] for row in logs[0][:steps]], dtype=float)
+        for ax, (key, ylabel, log_scale) in zip(axes, PANELS, strict=True):
+            values = np.array([[np.nan if row[key] is None else row[key] for row in log[:steps]] for log in logs])
+            mean, low, high = mean_and_interval(values.astype(float))
+            ax.plot(x, mean, label=f"{label} ({len(dirs)} seed{'s' if len(dirs) > 1 else ''})")
+            if len(dirs) > 1:
+                ax.fill_between(x, low, high, alpha=0.25)
+            ax.set_xlabel("timesteps")
+            ax.set_ylabel(ylabel)
+            if log_scale:
+                ax.set_yscale("log")
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,32 @@
+"""Learning curves: every seed drawn, the mean with a 95 % t-interval."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eval.learning_curves import mean_and_interval, plot_learning_curves
+
+
+def test_the_interval_is_the_t_interval_of_the_mean():
+    values = np.array([[1.0, 2.0], [3.0, np.nan], [5.0, 4.0]])
+    mean, low, high = mean_and_interval(values)
+    assert mean.tolist() == [3.0, 3.0]
+    half = 4.302652729911275 * 2.0 / np.sqrt(3)  # t_0.975(2) * s / sqrt(n) for (1, 3, 5)
+    assert low[0] == pytest.approx(3.0 - half) and high[0] == pytest.approx(3.0 + half)
+    assert high[1] - low[1] == pytest.approx(2 * 12.706204736174707 * np.sqrt(2.0) / np.sqrt(2))
+
+
+def test_a_figure_is_drawn_from_eval_logs(tmp_path):
+    dirs = []
+    for seed in range(2):
+        run = tmp_path / f"seed-{seed}"
+        run.mkdir()
+        rows = [
+            {"timesteps": t, "mean_state_cost_m": 0.01 / (1 + t) + seed * 1e-3, "mean_snap_cost_m_s4": 100.0 + t,
+             "fall_rate": 1.0 / (1 + t)} for t in range(4)
+        ]  # fmt: skip
+        (run / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        dirs.append(run)
+    out = plot_learning_curves({"ppo": dirs}, tmp_path / "curves.png", title="t")
+    assert out.stat().st_size > 10_000
