@@ -13,13 +13,16 @@ Each control step, with gains (K_p^m, K_d^m) on the momentum, K_f the admittance
    holds the robot still at the start (``equilibrium_torques``, recomputed from this model);
 6. joint PD:  tau = K_p^pos (q_cmd - q_j) - K_d^pos q'_j.
 
-On a failed force QP the controller raises ``controllers.qp.SolverError`` (the run ends).
+One control step is the estimator's update plus one compiled call (``controllers.kernels.
+adm_ctrl_step``). On a failed QP the controller raises ``controllers.qp.SolverError`` (the run
+ends); infeasible cones raise its subclass ``controllers.qp.QPInfeasible``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from controllers import kernels as ck
 from controllers.common import POSTURE_KP, QP_REGULARIZATION, equilibrium_torques
 from controllers.estimation import KinematicEstimator
 from controllers.force_distribution import ForceDistribution
@@ -39,6 +42,10 @@ class AdmCtrl:
         model: the robot model (assumed perfect).
         control_period: dt of the reference integration [s].
         estimator: source of the state estimates; defaults to the measurements themselves.
+        qp_backend: solver of the force QP (``controllers.qp.BACKENDS``).
+
+    Attributes:
+        qps: the QPs by role, {"force distribution", "ik"} (for their solve statistics).
     """
 
     name = "adm-ctrl"
@@ -50,22 +57,51 @@ class AdmCtrl:
         *,
         control_period: float = 1e-3,
         estimator=None,
+        qp_backend: str = "active-set",
     ) -> None:
         self.gains = gains if gains is not None else AdmCtrlGains()
         self.model = model if model is not None else BipedModel()
         self.dt = control_period
         self.estimator = estimator if estimator is not None else KinematicEstimator(self.model)
-        self.com_ref = np.zeros(2)
-        self.q_cmd = np.zeros(4)
-        self.kp_pos = np.zeros(4)
-        self.kd_pos = np.zeros(4)
-        self.kf = np.array([self.gains.kf_y, self.gains.kf_z] * 2)
-        self.f_des = np.zeros(4)
-        self._forces = ForceDistribution(self.model)
-        self._ik_diag = (W_POSTURE_IK**2 + QP_REGULARIZATION) * np.eye(4)
+        self._forces = ForceDistribution(self.model, backend=qp_backend)
         self._ik = EqualityQP(4, 0)
-        self._no_rows = np.zeros((0, 4))
-        self._no_rhs = np.zeros(0)
+        self.qps = {"force distribution": self._forces.qp, "ik": self._ik}
+        p = self._params = np.zeros(ck.AC_SIZE)
+        self._forces.write_params(p, self.gains.kp_mom, self.gains.kd_mom)
+        p[ck.AC_DT] = control_period
+        p[ck.AC_W_IK2] = W_POSTURE_IK**2
+        p[ck.AC_POSTURE_KP] = POSTURE_KP
+        p[ck.AC_REG] = QP_REGULARIZATION
+        p[ck.AC_KF : ck.AC_KF + 4] = [self.gains.kf_y, self.gains.kf_z] * 2
+        self._state = np.zeros(ck.ACS_SIZE)
+        self._compiled = self._forces.qp.compiled
+        self._fd_ws = self._forces.qp.workspace
+        self._ik_ws = self._ik.workspace
+
+    @property
+    def com_ref(self) -> np.ndarray:
+        """CoM reference c* [m], set at ``reset``."""
+        return self._params[ck.FD_COM_REF : ck.FD_COM_REF + 2]
+
+    @property
+    def q_cmd(self) -> np.ndarray:
+        """Joint reference q_cmd [rad, m] (updated in place each step)."""
+        return self._state[ck.ACS_Q_CMD : ck.ACS_Q_CMD + 4]
+
+    @property
+    def f_des(self) -> np.ndarray:
+        """Desired forces f_d of the latest step [N] (updated in place)."""
+        return self._state[ck.ACS_F_DES : ck.ACS_F_DES + 4]
+
+    @property
+    def kp_pos(self) -> np.ndarray:
+        """Joint-PD stiffness K_p^pos = kp_bar diag(M0)_j, set at ``reset``."""
+        return self._params[ck.AC_KP_POS : ck.AC_KP_POS + 4]
+
+    @property
+    def kd_pos(self) -> np.ndarray:
+        """Joint-PD damping K_d^pos = kd_bar diag(M0)_j, set at ``reset``."""
+        return self._params[ck.AC_KD_POS : ck.AC_KD_POS + 4]
 
     def reset(self, meas: Measurement) -> None:
         """Joint-PD gains from diag(M0), the CoM reference, and the gravity-offset q_cmd."""
@@ -73,22 +109,27 @@ class AdmCtrl:
         est = self.estimator.update(meas)
         self.com_ref[:] = est.com
         diag = np.diag(est.terms.M)[3:]
-        self.kp_pos = self.gains.kp_bar * diag
-        self.kd_pos = self.gains.kd_bar * diag
+        self.kp_pos[:] = self.gains.kp_bar * diag
+        self.kd_pos[:] = self.gains.kd_bar * diag
         _, tau0 = equilibrium_torques(self.model, meas.q)
-        self.q_cmd = meas.q[4:] + tau0 / self.kp_pos
+        self.q_cmd[:] = meas.q[4:] + tau0 / self.kp_pos
+        self._state[ck.ACS_F_DES :] = 0.0
         self._forces.reset()
 
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        t = est.terms
-        self.f_des = self._forces.solve(est, self.com_ref, self.gains.kp_mom, self.gains.kd_mom)
-        foot_vel_des = -self.kf * (self.f_des - est.f)
-        # Jc' has zero base columns, so the base rows of the IK normal equations reduce to
-        # 1e-8 q'_base = 0: only the 4 joint columns remain (the same minimiser).
-        Jj = t.Jc[:, 3:]
-        H = Jj.T @ Jj + self._ik_diag
-        rhs = Jj.T @ foot_vel_des - W_POSTURE_IK**2 * POSTURE_KP * meas.q[4:]
-        self.q_cmd += self.dt * self._ik.solve(H, -rhs, self._no_rows, self._no_rhs)
-        return self.kp_pos * (self.q_cmd - meas.q[4:]) - self.kd_pos * meas.v[3:]
+        stage = ck.STAGE_ALL if self._compiled else ck.STAGE_LOAD
+        self._step(stage, est, meas)
+        if stage == ck.STAGE_LOAD:  # the "osqp" backend solves the force QP in Python
+            self._forces.qp.solve_in_place()
+            self._step(ck.STAGE_FINISH, est, meas)
+        return self._state[ck.ACS_TAU : ck.ACS_TAU + 4].copy()
+
+    def _step(self, stage: int, est, meas: Measurement) -> None:
+        failed = ck.adm_ctrl_step(
+            stage, est.terms.buffer, est.com, est.com_vel, est.ang_mom, est.f, meas.q, meas.v, self._params,
+            self._state, *self._fd_ws, *self._ik_ws,
+        )  # fmt: skip
+        if failed:
+            (self._forces.qp, self._ik)[failed - 1].check()

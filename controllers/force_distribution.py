@@ -8,52 +8,49 @@ theta (l^Sigma = I_c theta, references 0 except c*):
     f_d = argmin || X f - x''_d ||^2 + 1e-8 ||f||^2   s.t. the friction cones (mu = 0.3, f_z >= 10 N)
 
 with X = [[I2, I2], [-(p_z^L - c_z), p_y^L - c_y, -(p_z^R - c_z), p_y^R - c_y]] from the
-kinematic foot positions p at the measured q.
+kinematic foot positions p at the measured q. The QP is built and solved inside the step
+kernels of the two controllers (``controllers.kernels``); this module owns it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from controllers import kernels as ck
 from controllers.common import F_MIN, MU, QP_REGULARIZATION
-from controllers.estimation import Estimate
-from controllers.kernels import force_distribution_terms
-from controllers.qp import InequalityQP, friction_cone_rows
+from controllers.qp import InequalityQP, cone_row_groups, friction_cone_rows
 from viscobal_env.model import BipedModel
 
 
 class ForceDistribution:
-    """The friction-cone force-distribution QP, set up once (OSQP pattern, warm start)."""
+    """The friction-cone force-distribution QP (4 forces, 6 cone rows) and its kernel parameters.
 
-    def __init__(self, model: BipedModel) -> None:
+    Args:
+        model: the robot model (mass, gravity).
+        backend: the QP backend (``controllers.qp.BACKENDS``).
+
+    Attributes:
+        qp: the ``InequalityQP``; its rows are grouped "friction cone left foot" (rows 0-2) and
+            "friction cone right foot" (rows 3-5).
+    """
+
+    def __init__(self, model: BipedModel, *, backend: str = "active-set") -> None:
         self.model = model
-        self._G, self._cone_upper = friction_cone_rows(MU, F_MIN)
-        self._qp = InequalityQP(np.ones((4, 4)), np.zeros((0, 4)), self._G)
-        self._H = np.zeros((4, 4))
-        self._grad = np.zeros(4)
-        self._empty_C = np.zeros((0, 4))
-        self._empty_d = np.zeros(0)
+        G, upper = friction_cone_rows(MU, F_MIN)
+        self.qp = InequalityQP(
+            np.ones((4, 4)), np.zeros((0, 4)), G, groups=cone_row_groups("friction cone"), backend=backend
+        )
+        self.qp.G[:] = G
+        self.qp.upper[:] = upper
+
+    def write_params(self, p: np.ndarray, kp_mom: float, kd_mom: float) -> None:
+        """Fill the force-distribution block p[:FD_SIZE] of a step kernel's parameters (c* left at 0)."""
+        p[ck.FD_MASS] = self.model.mass
+        p[ck.FD_GRAVITY] = self.model.gravity
+        p[ck.FD_KP] = kp_mom
+        p[ck.FD_KD] = kd_mom
+        p[ck.FD_REG] = QP_REGULARIZATION
 
     def reset(self) -> None:
-        """Forget the warm-start state."""
-        self._qp.reset()
-
-    def solve(self, est: Estimate, com_ref: np.ndarray, kp_mom: float, kd_mom: float) -> np.ndarray:
-        """Desired forces f_d (L y, L z, R y, R z) [N] for this step (module docstring)."""
-        force_distribution_terms(
-            est.com,
-            est.com_vel,
-            com_ref,
-            est.ang_mom,
-            est.theta,
-            est.terms.robot_inertia,
-            est.terms.foot_pos,
-            self.model.mass,
-            self.model.gravity,
-            kp_mom,
-            kd_mom,
-            QP_REGULARIZATION,
-            self._H,
-            self._grad,
-        )
-        return self._qp.solve(self._H, self._grad, self._empty_C, self._empty_d, self._G, self._cone_upper)
+        """Forget the warm-start state (the "osqp" backend's)."""
+        self.qp.reset()

@@ -1,38 +1,39 @@
-"""Compiled dense linear algebra of the controllers' QP layer (``viscobal_env.jit.kernel``)."""
+"""Compiled per-step work of the controllers: task and constraint rows, and one fused kernel per controller.
+
+Each controller's ``compute`` is one call of its ``*_step`` kernel (after the estimator's
+update): it builds the QP rows in the QP's own workspace (``controllers.qp.QP``), solves it
+with ``controllers.active_set.qp_solve`` and writes the torques, all in compiled code. The
+``stage`` argument splits a step for the "osqp" backend, whose solve runs in Python:
+STAGE_LOAD builds the inequality QP and returns, STAGE_FINISH takes its solution from there
+on; STAGE_ALL does everything. A step returns 0, or 1 + the index of the QP that failed (the
+caller raises through that QP's ``check``).
+
+Parameters and outputs live in one float array per controller, laid out by the ``*_``
+index constants below. Also here: the exact working-set stage of the "osqp" backend
+(``working_set_solve``). All kernels are ``viscobal_env.jit.kernel``s.
+"""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from controllers.active_set import (
+    MAT_C,
+    MAT_G,
+    MAT_H,
+    QP_OK,
+    VEC_D,
+    VEC_G,
+    VEC_UP,
+    VEC_X,
+    qp_solve,
+)
+from viscobal_env import kernels as vk
 from viscobal_env.jit import kernel
 
-
-@kernel
-def kkt_solve(H, g, C, d, kkt, sol):
-    """Solve [[H, C^T], [C, 0]] [x; lam] = [-g; d] by LU with partial pivoting, in place.
-
-    ``kkt`` is an (n + m, n + m) workspace, ``sol`` (n + m,) receives (x, lam). Returns the
-    smallest pivot relative to the largest entry of the KKT matrix, a cheap singularity
-    indicator: it is ~1e-16 or 0 when C is row-rank deficient (an exactly dependent row
-    eliminates to round-off), and it is returned before the back substitution when a pivot
-    is exactly zero (sol is then undefined).
-    """
-    n = H.shape[0]
-    m = C.shape[0]
-    size = n + m
-    for i in range(n):
-        for j in range(n):
-            kkt[i, j] = H[i, j]
-        for j in range(m):
-            kkt[i, n + j] = C[j, i]
-        sol[i] = -g[i]
-    for i in range(m):
-        for j in range(n):
-            kkt[n + i, j] = C[i, j]
-        for j in range(m):
-            kkt[n + i, n + j] = 0.0
-        sol[n + i] = d[i]
-    return _lu_solve(kkt, sol, size)
+STAGE_ALL, STAGE_LOAD, STAGE_FINISH = 0, 1, 2
 
 
 @kernel
@@ -375,3 +376,250 @@ def flex_k_cone_rows(B, f, df, Jc, Jc_dot_v, K, limit, a_max, horizon, margin, s
             for c in range(4):
                 acc += B[r, c] * Jc[c, j]
             G[r, j] = -K * acc
+
+
+# ---------------------------------------------------------------------------------------------
+# Fused control steps. ``tb`` is a ModelTerms buffer (viscobal_env.kernels offsets); com,
+# com_vel, f, df and ang_mom are the estimates; q, v, f_meas the measurement.
+
+
+@kernel
+def _terms(tb):
+    """Views (M, h, Jc, Jc' v, foot positions) of a ModelTerms buffer."""
+    M = tb[vk.OFF_M : vk.OFF_M + 49].reshape((7, 7))
+    Jc = tb[vk.OFF_JC : vk.OFF_JC + 28].reshape((4, 7))
+    return M, tb[vk.OFF_H : vk.OFF_H + 7], Jc, tb[vk.OFF_DJC : vk.OFF_DJC + 4], tb[vk.OFF_PF : vk.OFF_PF + 4]
+
+
+@kernel
+def _solve_qp(mats, vecs, ints, index):
+    """qp_solve, mapped to the step's return convention (0, or 1 + index of the failed QP)."""
+    return 0 if qp_solve(mats, vecs, ints) == QP_OK else 1 + index
+
+
+# Force distribution (Adm-Ctrl, TSID-Adm): p[FD_*]
+FD_MASS, FD_GRAVITY, FD_KP, FD_KD, FD_REG = range(5)
+FD_COM_REF = 5  # (2,)
+FD_SIZE = 7
+
+
+@kernel
+def _force_distribution_load(tb, com, com_vel, ang_mom, theta, fd, mats, vecs):
+    """H, g of the force-distribution QP (its cone rows G, upper are constant)."""
+    force_distribution_terms(
+        com, com_vel, fd[FD_COM_REF : FD_COM_REF + 2], ang_mom, theta, tb[vk.OFF_AG + 2], tb[vk.OFF_PF : vk.OFF_PF + 4],
+        fd[FD_MASS], fd[FD_GRAVITY], fd[FD_KP], fd[FD_KD], fd[FD_REG], mats[MAT_H], vecs[VEC_G],
+    )  # fmt: skip
+
+
+# Adm-Ctrl: p[AC_*] after the force-distribution block; state s[ACS_*]
+AC_DT, AC_W_IK2, AC_POSTURE_KP, AC_REG = FD_SIZE, FD_SIZE + 1, FD_SIZE + 2, FD_SIZE + 3
+AC_KF, AC_KP_POS, AC_KD_POS = FD_SIZE + 4, FD_SIZE + 8, FD_SIZE + 12  # (4,) each
+AC_SIZE = FD_SIZE + 16
+ACS_Q_CMD, ACS_F_DES, ACS_TAU, ACS_FOOT_VEL = 0, 4, 8, 12  # (4,) each
+ACS_SIZE = 16
+
+
+@kernel
+def adm_ctrl_step(
+    stage, tb, com, com_vel, ang_mom, f, q, v, p, s, fd_mats, fd_vecs, fd_ints, ik_mats, ik_vecs, ik_ints
+):
+    """One Adm-Ctrl step (``controllers.adm_ctrl``): force QP, admittance, per-limb IK, q_cmd, joint PD."""
+    if stage != STAGE_FINISH:
+        _force_distribution_load(tb, com, com_vel, ang_mom, math.atan2(q[3], q[2]), p, fd_mats, fd_vecs)
+        if stage == STAGE_LOAD:
+            return 0
+        status = _solve_qp(fd_mats, fd_vecs, fd_ints, 0)
+        if status:
+            return status
+    Jc = tb[vk.OFF_JC : vk.OFF_JC + 28].reshape((4, 7))
+    f_des, foot_vel = s[ACS_F_DES : ACS_F_DES + 4], s[ACS_FOOT_VEL : ACS_FOOT_VEL + 4]
+    x_fd = fd_vecs[VEC_X]
+    for i in range(4):
+        f_des[i] = x_fd[i]
+        foot_vel[i] = -p[AC_KF + i] * (f_des[i] - f[i])
+    # IK over the joint columns of Jc (the base columns are zeroed): H = Jj'Jj + (w^2 + eps) I,
+    # g = -(Jj' p'_d - w^2 K_p q_j)
+    H, g = ik_mats[MAT_H], ik_vecs[VEC_G]
+    diag = p[AC_W_IK2] + p[AC_REG]
+    for i in range(4):
+        acc = 0.0
+        for r in range(4):
+            acc += Jc[r, 3 + i] * foot_vel[r]
+        g[i] = -(acc - p[AC_W_IK2] * p[AC_POSTURE_KP] * q[4 + i])
+        for j in range(4):
+            acc = 0.0
+            for r in range(4):
+                acc += Jc[r, 3 + i] * Jc[r, 3 + j]
+            H[i, j] = acc + (diag if i == j else 0.0)
+    status = _solve_qp(ik_mats, ik_vecs, ik_ints, 1)
+    if status:
+        return status
+    q_cmd, tau, dq = s[ACS_Q_CMD : ACS_Q_CMD + 4], s[ACS_TAU : ACS_TAU + 4], ik_vecs[VEC_X]
+    for i in range(4):
+        q_cmd[i] += p[AC_DT] * dq[i]
+        tau[i] = p[AC_KP_POS + i] * (q_cmd[i] - q[4 + i]) - p[AC_KD_POS + i] * v[3 + i]
+    return 0
+
+
+# TSID-Adm: p[TA_*] after the force-distribution block; state s[TAS_*]
+TA_STIFFNESS, TA_KF, TA_KP_ADM, TA_KD_ADM, TA_POSITION_FORM = range(FD_SIZE, FD_SIZE + 5)
+TA_DT, TA_W_POSTURE2, TA_POSTURE_KP, TA_POSTURE_KD = range(FD_SIZE + 5, FD_SIZE + 9)
+TA_REST_DEFLECTION = FD_SIZE + 9  # (4,)
+TA_H_REG = FD_SIZE + 13  # (15,) diagonal of the regularisation + posture Hessian
+TA_SIZE = FD_SIZE + 28
+TAS_F_DES, TAS_FOOT_ACC, TAS_TAU, TAS_RHS, TAS_F_EQ = 0, 4, 8, 12, 16  # (4,) each
+TAS_SIZE = 20
+
+
+@kernel
+def tsid_adm_step(
+    stage, tb, com, com_vel, ang_mom, f, df, q, v, f_meas, p, s, fd_mats, fd_vecs, fd_ints, mats, vecs, ints
+):
+    """One TSID-Adm step (``controllers.tsid_adm``): force QP, admittance, inverse-dynamics QP."""
+    if stage != STAGE_FINISH:
+        _force_distribution_load(tb, com, com_vel, ang_mom, math.atan2(q[3], q[2]), p, fd_mats, fd_vecs)
+        if stage == STAGE_LOAD:
+            return 0
+        status = _solve_qp(fd_mats, fd_vecs, fd_ints, 0)
+        if status:
+            return status
+    M, h, Jc, Jc_dot_v, _ = _terms(tb)
+    f_des, acc = s[TAS_F_DES : TAS_F_DES + 4], s[TAS_FOOT_ACC : TAS_FOOT_ACC + 4]
+    rhs, f_eq = s[TAS_RHS : TAS_RHS + 4], s[TAS_F_EQ : TAS_F_EQ + 4]
+    f_des[:] = fd_vecs[VEC_X, :4]
+    admittance_foot_acceleration(
+        f, df, f_des, p[TA_STIFFNESS], p[TA_KF], p[TA_KP_ADM], p[TA_KD_ADM],
+        p[TA_REST_DEFLECTION : TA_REST_DEFLECTION + 4], p[TA_POSITION_FORM] != 0.0, acc,
+    )  # fmt: skip
+    H, g = mats[MAT_H], vecs[VEC_G]
+    for i in range(15):
+        g[i] = 0.0
+        for j in range(15):
+            H[i, j] = p[TA_H_REG + i] if i == j else 0.0
+    for i in range(4):
+        rhs[i] = acc[i] - Jc_dot_v[i]
+        f_eq[i] = f_meas[i] + 0.5 * p[TA_DT] * df[i]
+    least_squares_rows(Jc, rhs, 1.0, H, g)
+    for j in range(4):
+        g[3 + j] += p[TA_W_POSTURE2] * (p[TA_POSTURE_KP] * q[4 + j] + p[TA_POSTURE_KD] * v[3 + j])
+    tsid_equality_rows(M, h, Jc, f_eq, False, mats[MAT_C], vecs[VEC_D])
+    status = _solve_qp(mats, vecs, ints, 1)
+    if status:
+        return status
+    s[TAS_TAU : TAS_TAU + 4] = vecs[VEC_X, 11:15]
+    return 0
+
+
+# TSID-Flex-K: p[FK_*]; state s[FKS_*]
+FK_MASS, FK_GRAVITY, FK_STIFFNESS, FK_DT, FK_HORIZON, FK_MARGIN, FK_W_POSTURE2, FK_CONES = range(8)
+FK_POSTURE_KP, FK_POSTURE_KD = 8, 9
+FK_GAINS = 10  # (4,) kp, kd, ka, kj
+FK_COM_REF = 14  # (2,)
+FK_POSTURE_REF = 16  # (7,)
+FK_CONE_B = 23  # (6, 4) row-major
+FK_CONE_LIMIT = 47  # (6,)
+FK_A_MAX = 53  # (6,)
+FK_H_REG = 59  # (15,)
+FK_SIZE = 74
+FKS_TAU, FKS_FORCE_ACC, FKS_F_EQ = 0, 4, 8  # (4,) each
+FKS_TARGET = 12  # (3,)
+FKS_TASK = 15  # (3, 7)
+FKS_S, FKS_DS, FKS_U = 36, 42, 48  # (6,) each
+FKS_SIZE = 54
+
+
+@kernel
+def flex_k_step(stage, tb, com, com_vel, ang_mom, f, df, q, v, f_meas, p, s, mats, vecs, ints):
+    """One TSID-Flex-K step (``controllers.tsid_flex_k``): feedback-linearisation QP with viability bounds."""
+    M, h, Jc, Jc_dot_v, foot_pos = _terms(tb)
+    K = p[FK_STIFFNESS]
+    if stage != STAGE_FINISH:
+        A = s[FKS_TASK : FKS_TASK + 21].reshape((3, 7))
+        target, f_eq = s[FKS_TARGET : FKS_TARGET + 3], s[FKS_F_EQ : FKS_F_EQ + 4]
+        flex_k_task(
+            com, com_vel, p[FK_COM_REF : FK_COM_REF + 2], ang_mom, math.atan2(q[3], q[2]), tb[vk.OFF_AG + 2], foot_pos,
+            Jc, Jc_dot_v, f, df, p[FK_GAINS : FK_GAINS + 4], K, p[FK_MASS], p[FK_GRAVITY], A, target,
+        )  # fmt: skip
+        H, g = mats[MAT_H], vecs[VEC_G]
+        for i in range(15):
+            g[i] = 0.0
+            for j in range(15):
+                H[i, j] = p[FK_H_REG + i] if i == j else 0.0
+        least_squares_rows(A, target, 1.0, H, g)
+        # posture error e = (base y, base z, asin(sin theta), q_j) - reference
+        w2, kp, kd = p[FK_W_POSTURE2], p[FK_POSTURE_KP], p[FK_POSTURE_KD]
+        for j in range(7):
+            if j < 2:
+                e = q[j]
+            elif j == 2:
+                e = math.asin(min(1.0, max(-1.0, q[3])))  # round-off guard
+            else:
+                e = q[j + 1]
+            g[j] += w2 * (kp * (e - p[FK_POSTURE_REF + j]) + kd * v[j])
+        for i in range(4):
+            f_eq[i] = f_meas[i] + 0.5 * p[FK_DT] * df[i]
+        tsid_equality_rows(M, h, Jc, f_eq, False, mats[MAT_C], vecs[VEC_D])
+        if p[FK_CONES] != 0.0:
+            flex_k_cone_rows(
+                p[FK_CONE_B : FK_CONE_B + 24].reshape((6, 4)), f, df, Jc, Jc_dot_v, K,
+                p[FK_CONE_LIMIT : FK_CONE_LIMIT + 6], p[FK_A_MAX : FK_A_MAX + 6], p[FK_HORIZON], p[FK_MARGIN],
+                s[FKS_S : FKS_S + 6], s[FKS_DS : FKS_DS + 6], s[FKS_U : FKS_U + 6], mats[MAT_G], vecs[VEC_UP],
+            )  # fmt: skip
+        if stage == STAGE_LOAD:
+            return 0
+        status = _solve_qp(mats, vecs, ints, 0)
+        if status:
+            return status
+    x = vecs[VEC_X]
+    for r in range(4):
+        acc = Jc_dot_v[r]
+        for j in range(7):
+            acc += Jc[r, j] * x[j]
+        s[FKS_FORCE_ACC + r] = -K * acc
+        s[FKS_TAU + r] = x[11 + r]
+    return 0
+
+
+# TSID-Rigid: p[TR_*]; state s[TRS_*]
+TR_KP, TR_KD, TR_W_POSTURE2, TR_POSTURE_KP, TR_POSTURE_KD, TR_W_FORCE2, TR_PAPER_FORM = range(7)
+TR_COM_REF = 7  # (2,)
+TR_H_REG = 9  # (15,)
+TR_SIZE = 24
+TRS_TAU, TRS_ACC, TRS_RHS4, TRS_ANG_RHS = 0, 4, 6, 10  # tau (4), c''_d (2), -Jc' v (4), angular target (1)
+TRS_SIZE = 11
+
+
+@kernel
+def tsid_rigid_step(stage, tb, com, com_vel, ang_mom, f, q, v, p, s, mats, vecs, ints):
+    """One TSID-Rigid step (``controllers.tsid_rigid``): CoM task QP with rigid contacts (+ paper form)."""
+    M, h, Jc, Jc_dot_v, _ = _terms(tb)
+    if stage != STAGE_FINISH:
+        H, g = mats[MAT_H], vecs[VEC_G]
+        for i in range(15):
+            g[i] = 0.0
+            for j in range(15):
+                H[i, j] = p[TR_H_REG + i] if i == j else 0.0
+        acc = s[TRS_ACC : TRS_ACC + 2]
+        for i in range(2):
+            acc[i] = -p[TR_KP] * (com[i] - p[TR_COM_REF + i]) - p[TR_KD] * com_vel[i] - tb[vk.OFF_DCOM + i]
+        least_squares_rows(tb[vk.OFF_JCOM : vk.OFF_JCOM + 14].reshape((2, 7)), acc, 1.0, H, g)
+        for j in range(4):
+            g[3 + j] += p[TR_W_POSTURE2] * (p[TR_POSTURE_KP] * q[4 + j] + p[TR_POSTURE_KD] * v[3 + j])
+            g[7 + j] -= p[TR_W_FORCE2] * f[j]
+        if p[TR_PAPER_FORM] != 0.0:
+            ang = s[TRS_ANG_RHS : TRS_ANG_RHS + 1]
+            theta = math.atan2(q[3], q[2])
+            ang[0] = -p[TR_KP] * tb[vk.OFF_AG + 2] * theta - p[TR_KD] * ang_mom - tb[vk.OFF_DAGV]
+            least_squares_rows(tb[vk.OFF_AG : vk.OFF_AG + 7].reshape((1, 7)), ang, 1.0, H, g)
+        rhs4 = s[TRS_RHS4 : TRS_RHS4 + 4]
+        for i in range(4):
+            rhs4[i] = -Jc_dot_v[i]
+        tsid_equality_rows(M, h, Jc, rhs4, True, mats[MAT_C], vecs[VEC_D])
+        if stage == STAGE_LOAD:
+            return 0
+        status = _solve_qp(mats, vecs, ints, 0)
+        if status:
+            return status
+    s[TRS_TAU : TRS_TAU + 4] = vecs[VEC_X, 11:15]
+    return 0

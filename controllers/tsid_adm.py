@@ -22,17 +22,19 @@ Each control step, with gains (K_p^adm, K_d^adm, K_p^m, K_d^m, K_f = c / K):
    Eq. (25), which the published code applies here as well). No inequalities: the equality-only
    problem is solved exactly.
 
-On a failed solve the controller raises ``controllers.qp.SolverError`` (the run ends).
+One control step is the estimator's update plus one compiled call (``controllers.kernels.
+tsid_adm_step``). On a failed solve the controller raises ``controllers.qp.SolverError`` (the
+run ends); infeasible cones raise its subclass ``controllers.qp.QPInfeasible``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from controllers import kernels as ck
 from controllers.common import POSTURE_KD, POSTURE_KP, QP_REGULARIZATION
 from controllers.estimation import KinematicEstimator
 from controllers.force_distribution import ForceDistribution
-from controllers.kernels import admittance_foot_acceleration, least_squares_rows, tsid_equality_rows
 from controllers.lqr_tuning import TsidAdmGains
 from controllers.qp import EqualityQP
 from viscobal_env.errors import ConfigError
@@ -55,6 +57,10 @@ class TsidAdm:
         admittance: "position" (published code) or "velocity" (the paper's equations).
         control_period: dt of the force-variation compensation [s].
         estimator: source of the state estimates; defaults to the measurements themselves.
+        qp_backend: solver of the force QP (``controllers.qp.BACKENDS``).
+
+    Attributes:
+        qps: the QPs by role, {"force distribution", "inverse dynamics"}.
     """
 
     name = "tsid-adm"
@@ -68,6 +74,7 @@ class TsidAdm:
         admittance: str = "position",
         control_period: float = 1e-3,
         estimator=None,
+        qp_backend: str = "active-set",
     ) -> None:
         check_positive("contact_stiffness", contact_stiffness, "[N/m]")
         check_positive("control_period", control_period, "[s]")
@@ -79,47 +86,66 @@ class TsidAdm:
         self.admittance = admittance
         self.dt = control_period
         self.estimator = estimator if estimator is not None else KinematicEstimator(self.model)
-        self.com_ref = np.zeros(2)
-        self.f_des = np.zeros(4)
-        self.foot_acc_des = np.zeros(4)
-        half_weight = 0.5 * self.model.mass * self.model.gravity
-        self._rest_deflection = np.array([0.0, -half_weight / contact_stiffness] * 2)
-        self._forces = ForceDistribution(self.model)
+        self._forces = ForceDistribution(self.model, backend=qp_backend)
         self._qp = EqualityQP(N_X, 11)
-        self._C = np.zeros((11, N_X))
-        self._d = np.zeros(11)
-        self._H = np.zeros((N_X, N_X))
-        self._grad = np.zeros(N_X)
-        self._f_eq = np.zeros(4)
-        self._H_reg = QP_REGULARIZATION * np.eye(N_X)
-        for j in range(3, 7):
-            self._H_reg[j, j] += W_POSTURE**2
+        self.qps = {"force distribution": self._forces.qp, "inverse dynamics": self._qp}
+        p = self._params = np.zeros(ck.TA_SIZE)
+        self._forces.write_params(p, gains.kp_mom, gains.kd_mom)
+        half_weight = 0.5 * self.model.mass * self.model.gravity
+        p[ck.TA_STIFFNESS] = contact_stiffness
+        p[ck.TA_KF] = gains.kf
+        p[ck.TA_KP_ADM] = gains.kp_adm
+        p[ck.TA_KD_ADM] = gains.kd_adm
+        p[ck.TA_POSITION_FORM] = 1.0 if admittance == "position" else 0.0
+        p[ck.TA_DT] = control_period
+        p[ck.TA_W_POSTURE2] = W_POSTURE**2
+        p[ck.TA_POSTURE_KP] = POSTURE_KP
+        p[ck.TA_POSTURE_KD] = POSTURE_KD
+        p[ck.TA_REST_DEFLECTION : ck.TA_REST_DEFLECTION + 4] = [0.0, -half_weight / contact_stiffness] * 2
+        h_reg = p[ck.TA_H_REG : ck.TA_H_REG + N_X]
+        h_reg[:] = QP_REGULARIZATION
+        h_reg[3:7] += W_POSTURE**2
+        self._state = np.zeros(ck.TAS_SIZE)
+        self._compiled = self._forces.qp.compiled
+        self._fd_ws = self._forces.qp.workspace
+        self._ws = self._qp.workspace
+
+    @property
+    def com_ref(self) -> np.ndarray:
+        """CoM reference c* [m], set at ``reset``."""
+        return self._params[ck.FD_COM_REF : ck.FD_COM_REF + 2]
+
+    @property
+    def f_des(self) -> np.ndarray:
+        """Desired forces f_d of the latest step [N] (updated in place)."""
+        return self._state[ck.TAS_F_DES : ck.TAS_F_DES + 4]
+
+    @property
+    def foot_acc_des(self) -> np.ndarray:
+        """Desired foot accelerations p''* of the latest step [m/s^2]."""
+        return self._state[ck.TAS_FOOT_ACC : ck.TAS_FOOT_ACC + 4]
 
     def reset(self, meas: Measurement) -> None:
         """Take the CoM at the first measurement as the reference c*."""
         self.estimator.reset(meas)
         self.com_ref[:] = self.estimator.update(meas).com
+        self._state[:] = 0.0
         self._forces.reset()
 
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        t = est.terms
-        g = self.gains
-        self.f_des = self._forces.solve(est, self.com_ref, g.kp_mom, g.kd_mom)
-        acc = self.foot_acc_des
-        admittance_foot_acceleration(
-            est.f, est.df, self.f_des, self.stiffness, g.kf, g.kp_adm, g.kd_adm, self._rest_deflection,
-            self.admittance == "position", acc,
+        stage = ck.STAGE_ALL if self._compiled else ck.STAGE_LOAD
+        self._step(stage, est, meas)
+        if stage == ck.STAGE_LOAD:  # the "osqp" backend solves the force QP in Python
+            self._forces.qp.solve_in_place()
+            self._step(ck.STAGE_FINISH, est, meas)
+        return self._state[ck.TAS_TAU : ck.TAS_TAU + 4].copy()
+
+    def _step(self, stage: int, est, meas: Measurement) -> None:
+        failed = ck.tsid_adm_step(
+            stage, est.terms.buffer, est.com, est.com_vel, est.ang_mom, est.f, est.df, meas.q, meas.v, meas.f,
+            self._params, self._state, *self._fd_ws, *self._ws,
         )  # fmt: skip
-        H = self._H
-        H[:] = self._H_reg
-        grad = self._grad
-        grad[:] = 0.0
-        least_squares_rows(t.Jc, acc - t.Jc_dot_v, 1.0, H, grad)
-        grad[3:7] += W_POSTURE**2 * (POSTURE_KP * meas.q[4:] + POSTURE_KD * meas.v[3:])
-        self._f_eq[:] = meas.f + 0.5 * self.dt * est.df
-        C, d = self._C, self._d
-        tsid_equality_rows(t.M, t.h, t.Jc, self._f_eq, False, C, d)
-        x = self._qp.solve(H, grad, C, d)
-        return x[11:15].copy()
+        if failed:
+            (self._forces.qp, self._qp)[failed - 1].check()

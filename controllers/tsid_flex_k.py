@@ -31,20 +31,23 @@ Friction cones (``viability_upper_bounds``): each cone row s = b^T f <= s_max is
 acceleration, s'' <= U, so that over the horizon Delta = 1.1 dt the row can still be stopped
 before its limit with a deceleration of at most a_max = |b^T 1| f''_max (f''_max = 2e4 N/s^2).
 
-On a failed solve the controller raises ``controllers.qp.SolverError`` (the run ends).
+One control step is the estimator's update plus one compiled call (``controllers.kernels.
+flex_k_step``). The cone rows are grouped "viability bound f'' left foot" (rows 0-2) and
+"... right foot" (rows 3-5): if they are infeasible the controller raises
+``controllers.qp.QPInfeasible`` naming the group ("qp-infeasible: viability bound f'' left
+foot"); any other failed solve raises ``controllers.qp.SolverError``. Either ends the run.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from controllers import kernels as ck
 from controllers.common import F_MIN, MU, POSTURE_KD, POSTURE_KP, QP_REGULARIZATION
 from controllers.estimation import KinematicEstimator
-from controllers.kernels import flex_k_cone_rows, flex_k_task, least_squares_rows, tsid_equality_rows, viability_bounds
+from controllers.kernels import viability_bounds
 from controllers.lqr_tuning import TsidFlexKGains
-from controllers.qp import InequalityQP, friction_cone_rows
+from controllers.qp import InequalityQP, cone_row_groups, friction_cone_rows
 from viscobal_env.model import BipedModel
 from viscobal_env.robot import REFERENCE_BASE_HEIGHT
 from viscobal_env.sensors import Measurement
@@ -112,6 +115,10 @@ class TsidFlexK:
         control_period: dt of the compensation and of the viability horizon [s].
         estimator: source of the state estimates; defaults to the measurements themselves.
         friction_cones: impose the viability bounds (as published); False drops them.
+        qp_backend: solver of the QP (``controllers.qp.BACKENDS``).
+
+    Attributes:
+        qps: the QP by role, {"inverse dynamics"}.
     """
 
     name = "tsid-flex-k"
@@ -125,6 +132,7 @@ class TsidFlexK:
         control_period: float = 1e-3,
         estimator=None,
         friction_cones: bool = True,
+        qp_backend: str = "active-set",
     ) -> None:
         check_positive("contact_stiffness", contact_stiffness, "[N/m]")
         check_positive("control_period", control_period, "[s]")
@@ -134,18 +142,7 @@ class TsidFlexK:
         self.dt = control_period
         self.friction_cones = friction_cones
         self.estimator = estimator if estimator is not None else KinematicEstimator(self.model)
-        self.com_ref = np.zeros(2)
-        #: f''_d = -K (Jc v'* + Jc' v) of the latest step [N/s^2] (the EKF's next input).
-        self.last_force_acc = np.zeros(4)
-        B, upper = friction_cone_rows(MU, F_MIN)
-        self._B = B
-        self._cone_limit = upper
-        self._a_max = np.abs(B @ np.ones(4)) * FORCE_ACC_MAX
-        self._C = np.zeros((11, N_X))
-        self._d = np.zeros(11)
-        self._G = np.zeros((6, N_X))
-        self._H_reg = QP_REGULARIZATION * np.eye(N_X)
-        self._H_reg[:7, :7] += W_POSTURE**2 * np.eye(7)
+        B, limit = friction_cone_rows(MU, F_MIN)
         C_pattern = np.zeros((11, N_X))
         C_pattern[:7, :] = 1.0
         C_pattern[7:, 7:11] = np.eye(4)
@@ -153,60 +150,65 @@ class TsidFlexK:
         G_pattern[:, :7] = 1.0
         H_pattern = np.zeros((N_X, N_X))
         H_pattern[:7, :7] = 1.0
-        self._qp = InequalityQP(H_pattern, C_pattern, G_pattern)
-        self._no_cone_G = np.zeros((6, N_X))
-        self._no_cone_upper = np.full(6, np.inf)
-        self._posture_ref = np.zeros(7)
-        self._posture_ref[1] = REFERENCE_BASE_HEIGHT
-        self._posture_err = np.zeros(7)
-        self._target = np.zeros(3)
-        self._A = np.zeros((3, 7))
-        self._gain_array = np.array([gains.kp, gains.kd, gains.ka, gains.kj])
-        self._H = np.zeros((N_X, N_X))
-        self._grad = np.zeros(N_X)
-        self._f_eq = np.zeros(4)
-        self._U = np.zeros(6)
-        self._s = np.zeros(6)
-        self._ds = np.zeros(6)
-        self._upper = np.zeros(6)
+        # Without cones the rows stay G = 0, upper = +inf (absent); with them the kernel writes both.
+        self._qp = InequalityQP(
+            H_pattern, C_pattern, G_pattern, groups=cone_row_groups("viability bound f''"), backend=qp_backend
+        )
+        self.qps = {"inverse dynamics": self._qp}
+        p = self._params = np.zeros(ck.FK_SIZE)
+        p[ck.FK_MASS] = self.model.mass
+        p[ck.FK_GRAVITY] = self.model.gravity
+        p[ck.FK_STIFFNESS] = contact_stiffness
+        p[ck.FK_DT] = control_period
+        p[ck.FK_HORIZON] = HORIZON_FACTOR * control_period
+        p[ck.FK_MARGIN] = VIOLATION_MARGIN
+        p[ck.FK_W_POSTURE2] = W_POSTURE**2
+        p[ck.FK_CONES] = 1.0 if friction_cones else 0.0
+        p[ck.FK_POSTURE_KP] = POSTURE_KP
+        p[ck.FK_POSTURE_KD] = POSTURE_KD
+        p[ck.FK_GAINS : ck.FK_GAINS + 4] = [gains.kp, gains.kd, gains.ka, gains.kj]
+        p[ck.FK_POSTURE_REF + 1] = REFERENCE_BASE_HEIGHT  # posture reference: joints 0, the unlowered base
+        p[ck.FK_CONE_B : ck.FK_CONE_B + 24] = B.ravel()
+        p[ck.FK_CONE_LIMIT : ck.FK_CONE_LIMIT + 6] = limit
+        p[ck.FK_A_MAX : ck.FK_A_MAX + 6] = np.abs(B @ np.ones(4)) * FORCE_ACC_MAX
+        h_reg = p[ck.FK_H_REG : ck.FK_H_REG + N_X]
+        h_reg[:] = QP_REGULARIZATION
+        h_reg[:7] += W_POSTURE**2
+        self._state = np.zeros(ck.FKS_SIZE)
+        self._compiled = self._qp.compiled
+        self._mats, self._vecs, self._ints = self._qp.workspace
+
+    @property
+    def com_ref(self) -> np.ndarray:
+        """CoM reference c* [m], set at ``reset``."""
+        return self._params[ck.FK_COM_REF : ck.FK_COM_REF + 2]
+
+    @property
+    def last_force_acc(self) -> np.ndarray:
+        """f''_d = -K (Jc v'* + Jc' v) of the latest step [N/s^2]: the EKF's next input."""
+        return self._state[ck.FKS_FORCE_ACC : ck.FKS_FORCE_ACC + 4]
 
     def reset(self, meas: Measurement) -> None:
         """Take the CoM at the first measurement as the reference c*; forget f''_d."""
         self.estimator.reset(meas)
         self.com_ref[:] = self.estimator.update(meas).com
-        self.last_force_acc[:] = 0.0
+        self._state[:] = 0.0
         self._qp.reset()
 
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
-        est = self.estimator.update(meas, self.last_force_acc)  # u = f''_d of the previous step
-        t = est.terms
-        K = self.stiffness
-        A, target = self._A, self._target
-        flex_k_task(
-            est.com, est.com_vel, self.com_ref, est.ang_mom, est.theta, t.robot_inertia, t.foot_pos, t.Jc,
-            t.Jc_dot_v, est.f, est.df, self._gain_array, K, self.model.mass, self.model.gravity, A, target,
-        )  # fmt: skip
-        H = self._H
-        H[:] = self._H_reg
-        grad = self._grad
-        grad[:] = 0.0
-        least_squares_rows(A, target, 1.0, H, grad)
-        err = self._posture_err
-        q = meas.q
-        err[0], err[1], err[2] = q[0], q[1], math.asin(min(1.0, max(-1.0, q[3])))  # asin(sin theta), round-off guard
-        err[3:] = q[4:]
-        err -= self._posture_ref
-        grad[:7] += W_POSTURE**2 * (POSTURE_KP * err + POSTURE_KD * meas.v)
-        self._f_eq[:] = meas.f + 0.5 * self.dt * est.df
-        tsid_equality_rows(t.M, t.h, t.Jc, self._f_eq, False, self._C, self._d)
-        if self.friction_cones:
-            flex_k_cone_rows(
-                self._B, est.f, est.df, t.Jc, t.Jc_dot_v, K, self._cone_limit, self._a_max, HORIZON_FACTOR * self.dt,
-                VIOLATION_MARGIN, self._s, self._ds, self._U, self._G, self._upper,
-            )  # fmt: skip
-            x = self._qp.solve(H, grad, self._C, self._d, self._G, self._upper)
-        else:
-            x = self._qp.solve(H, grad, self._C, self._d, self._no_cone_G, self._no_cone_upper)
-        self.last_force_acc = -K * (t.Jc @ x[:7] + t.Jc_dot_v)
-        return x[11:15].copy()
+        # u = f''_d of the previous step
+        est = self.estimator.update(meas, self._state[ck.FKS_FORCE_ACC : ck.FKS_FORCE_ACC + 4])
+        stage = ck.STAGE_ALL if self._compiled else ck.STAGE_LOAD
+        self._step(stage, est, meas)
+        if stage == ck.STAGE_LOAD:  # the "osqp" backend solves in Python
+            self._qp.solve_in_place()
+            self._step(ck.STAGE_FINISH, est, meas)
+        return self._state[ck.FKS_TAU : ck.FKS_TAU + 4].copy()
+
+    def _step(self, stage: int, est, meas: Measurement) -> None:
+        if ck.flex_k_step(
+            stage, est.terms.buffer, est.com, est.com_vel, est.ang_mom, est.f, est.df, meas.q, meas.v, meas.f,
+            self._params, self._state, self._mats, self._vecs, self._ints,
+        ):  # fmt: skip
+            self._qp.check()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers.errors import ControllerFailure
+from controllers.errors import ControllerFailure, QPInfeasible
 from viscobal_env import kernels as k
 from viscobal_env.falls import FallCriteria
 from viscobal_env.sensors import SensorModel, exact_measurement
@@ -47,7 +47,9 @@ class Trajectory:
     signals: dict[str, np.ndarray]
     tau: np.ndarray
     controller_log: dict[str, np.ndarray]
-    outcome: str  # "completed", "fell", "diverged" (simulator) or "controller-failed" (e.g. QP)
+    #: "completed", "fell", "diverged" (simulator), "qp-infeasible" (the controller's constraints
+    #: had no solution; the reason names the group) or "controller-failed" (any other failure)
+    outcome: str
     reason: str
     metadata: dict = field(default_factory=dict)
 
@@ -110,7 +112,8 @@ def run_episode(
 
     Returns:
         The ``Trajectory``; ``outcome`` says whether it completed, fell, diverged, or ended
-        because the controller failed (``ControllerFailure``, e.g. a QP solve).
+        because the controller's QP had no solution ("qp-infeasible", the reason naming the
+        constraint group) or the controller failed otherwise (``ControllerFailure``).
     """
     check_positive("duration", duration, "[s]")
     if sensors is not None and rng is None:
@@ -150,7 +153,8 @@ def run_episode(
         try:
             tau = np.asarray(controller.compute(measure()), dtype=np.float64)
         except ControllerFailure as exc:
-            outcome, reason, last = "controller-failed", f"{exc} at t = {sim.time:.4f} s", i
+            kind = "qp-infeasible" if isinstance(exc, QPInfeasible) else "controller-failed"
+            outcome, reason, last = kind, f"{exc} at t = {sim.time:.4f} s", i
             break
         if tau.shape != (4,) or not np.all(np.isfinite(tau)):
             outcome, reason, last = (

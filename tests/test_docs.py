@@ -11,7 +11,8 @@ EXTERNAL = "reference" + "-facts"  # the authors' notes that were never part of 
 def _tracked_text_files() -> list[Path]:
     names = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
     suffixes = {".py", ".md", ".json", ".toml", ".txt", ".yml", ".cfg"}
-    return [ROOT / n for n in names if Path(n).suffix in suffixes and (ROOT / n).is_file()]  # deleted: not yet committed
+    # a file deleted but not yet committed is skipped
+    return [ROOT / n for n in names if Path(n).suffix in suffixes and (ROOT / n).is_file()]
 
 
 def test_no_citation_of_a_document_outside_the_repository():

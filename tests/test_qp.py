@@ -2,7 +2,8 @@
 
 The reference for the inequality QP enumerates every active set of the (at most 6) cone
 rows and keeps the one whose KKT point is primal feasible and dual feasible; for a strictly
-convex QP that point is the unique optimum, found with plain dense linear algebra.
+convex QP that point is the unique optimum, found with plain dense linear algebra. Both
+backends ("active-set", the default, and "osqp") are checked against it and each other.
 """
 
 from itertools import combinations
@@ -12,7 +13,7 @@ import pytest
 import scipy.linalg
 
 import controllers.qp as qp_module
-from controllers.qp import EqualityQP, InequalityQP, SolverError, friction_cone_rows, stack_tasks
+from controllers.qp import EqualityQP, InequalityQP, QPInfeasible, SolverError, friction_cone_rows, stack_tasks
 
 N, N_EQ, N_IN = 15, 11, 6  # x = (v' in R^7, f in R^4, tau in R^4); dynamics + contact rows; cones
 FORCES = slice(7, 11)
@@ -133,9 +134,9 @@ def _slowly_varying_sequence(rng, steps=60):
     return sequence
 
 
-def _pattern_qp(problem, warm_start=True):
+def _pattern_qp(problem, warm_start=True, backend="active-set"):
     H, _, C, _, G, _ = problem
-    return InequalityQP(H != 0, C != 0, G != 0, warm_start=warm_start)
+    return InequalityQP(H != 0, C != 0, G != 0, warm_start=warm_start, backend=backend)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -206,14 +207,15 @@ def test_equality_qp_matches_null_space_solution():
 
 
 def test_equality_qp_rank_deficient_constraints_raise():
+    # (The status was "kkt singular" when a KKT LU detected this; the elimination of C now does.)
     rng = np.random.default_rng(1)
     H, g, C, d, _, _ = _controller_like_problem(rng)
     C[10] = C[3]  # duplicate a contact row: C loses full row rank
     d[10] = d[3]
-    with pytest.raises(SolverError, match="kkt singular") as info:
+    with pytest.raises(SolverError, match="rank-deficient equalities") as info:
         EqualityQP(N, N_EQ).solve(H, g, C, d)
-    assert info.value.status == "kkt singular"
-    assert info.value.iterations is None
+    assert info.value.status == "rank-deficient equalities"
+    assert info.value.iterations == 0
 
 
 def test_equality_qp_rejects_bad_sizes():
@@ -227,7 +229,8 @@ def test_equality_qp_rejects_bad_sizes():
 # InequalityQP
 
 
-def test_inequality_qp_matches_dense_reference():
+@pytest.mark.parametrize("backend", ["active-set", "osqp"])
+def test_inequality_qp_matches_dense_reference(backend):
     rng = np.random.default_rng(2)
     G, _ = _cone_matrix()
     qp = None
@@ -235,7 +238,7 @@ def test_inequality_qp_matches_dense_reference():
     for _ in range(200):
         problem = _controller_like_problem(rng)
         if qp is None:
-            qp = _pattern_qp(problem)
+            qp = _pattern_qp(problem, backend=backend)
         x_ref = _reference_qp(*problem)
         x = _solve(qp, problem)
         errors.append(_rel_err(x, x_ref))
@@ -250,7 +253,8 @@ def test_inequality_qp_matches_dense_reference():
     assert np.sum(n_active >= 2) >= 20
 
 
-def test_inequality_qp_matches_reference_with_controller_weights():
+@pytest.mark.parametrize("backend", ["active-set", "osqp"])
+def test_inequality_qp_matches_reference_with_controller_weights(backend):
     # TSID weights (force task 1e-4, so w^2 = 1e-8 equals the regularisation): curvatures of
     # 1e-8 along the force distribution, where ADMM's answer alone was off by up to 82 %.
     rng = np.random.default_rng(3)
@@ -258,7 +262,7 @@ def test_inequality_qp_matches_reference_with_controller_weights():
     for _ in range(30):
         problem = _controller_like_problem(rng, force_weight=1e-4)
         if qp is None:
-            qp = _pattern_qp(problem)
+            qp = _pattern_qp(problem, backend=backend)
         x = _solve(qp, problem)
         assert _rel_err(x, _reference_qp(*problem)) < 1e-6
         _check_multipliers(qp, problem, x)
@@ -287,8 +291,8 @@ def test_force_distribution_without_equalities():
 
 
 def test_exact_stage_repairs_a_poor_admm_active_set(monkeypatch):
-    # ADMM stopped after 25 iterations at a loose tolerance: its active set is often wrong,
-    # and the corrections of the exact stage must still reach the reference optimum.
+    # "osqp" backend: ADMM stopped after 25 iterations at a loose tolerance: its active set is
+    # often wrong, and the corrections of the exact stage must still reach the reference optimum.
     loose = dict(qp_module.OSQP_SETTINGS, eps_abs=1e-3, eps_rel=1e-3, max_iter=25)
     monkeypatch.setattr(qp_module, "OSQP_SETTINGS", loose)
     rng = np.random.default_rng(10)
@@ -296,7 +300,7 @@ def test_exact_stage_repairs_a_poor_admm_active_set(monkeypatch):
     for _ in range(40):
         problem = _controller_like_problem(rng, force_weight=1e-4)
         if qp is None:
-            qp = _pattern_qp(problem, warm_start=False)
+            qp = _pattern_qp(problem, warm_start=False, backend="osqp")
         x = _solve(qp, problem)
         assert _rel_err(x, _reference_qp(*problem)) < 1e-6
         _check_multipliers(qp, problem, x)
@@ -306,7 +310,8 @@ def test_exact_stage_repairs_a_poor_admm_active_set(monkeypatch):
     assert "maximum iterations reached" in statuses
 
 
-def test_infeasible_problem_raises_with_status():
+@pytest.mark.parametrize("backend", ["active-set", "osqp"])
+def test_infeasible_problem_raises_qp_infeasible_with_a_certificate(backend):
     rng = np.random.default_rng(4)
     H, g, C, d, G, upper = _controller_like_problem(rng)
     C_bad = C.copy()
@@ -314,13 +319,20 @@ def test_infeasible_problem_raises_with_status():
     C_bad[0, 8] = 1.0  # f_z^L = 0, against the cone row -f_z^L <= -10
     d_bad = d.copy()
     d_bad[0] = 0.0
-    qp = InequalityQP(H != 0, (C != 0) | (C_bad != 0), G != 0)
-    with pytest.raises(SolverError, match="primal infeasible") as info:
+    groups = ["left cone"] * 3 + ["right cone"] * 3
+    qp = InequalityQP(H != 0, (C != 0) | (C_bad != 0), G != 0, groups=groups, backend=backend)
+    with pytest.raises(QPInfeasible, match="^qp-infeasible: left cone") as info:
         qp.solve(H, g, C_bad, d_bad, G, upper)
-    assert "infeasible" in info.value.status
-    assert info.value.iterations == qp.last_iterations > 0
-    assert qp.last_status == info.value.status
-    # The failure dropped the warm-start state; a feasible problem still solves exactly.
+    error = info.value
+    assert isinstance(error, SolverError) and error.status == "infeasible"
+    assert error.group == "left cone" and 2 in error.rows
+    # Farkas: C^T y_eq + G^T y_in = 0 with y_in >= 0 and d^T y_eq + u^T y_in < 0.
+    y_eq, y_in = error.certificate
+    scale = np.abs(C_bad).max() * np.abs(y_eq).max() + np.abs(G).max()
+    tol = 1e-9 if backend == "active-set" else 1e-4  # ADMM's certificate is approximate
+    assert np.abs(C_bad.T @ y_eq + G.T @ y_in).max() <= tol * scale
+    assert np.all(y_in >= -tol) and d_bad @ y_eq + upper @ y_in < 0
+    # The failure leaves nothing behind: a feasible problem still solves exactly.
     x = qp.solve(H, g, C, d, G, upper)
     assert _rel_err(x, _reference_qp(H, g, C, d, G, upper)) < 1e-6
 
@@ -338,28 +350,30 @@ def test_lower_bounds_are_honoured():
 
 
 def test_warm_start_cuts_iterations():
+    # "osqp" only: the active-set backend starts every solve afresh (no warm start).
     sequence = _slowly_varying_sequence(np.random.default_rng(6))
     totals = {}
     for warm in (True, False):
-        qp = _pattern_qp(sequence[0], warm_start=warm)
+        qp = _pattern_qp(sequence[0], warm_start=warm, backend="osqp")
         iterations = []
         for problem in sequence:
             _solve(qp, problem)
-            iterations.append(qp.last_iterations)
+            iterations.append(qp.iterations)
         totals[warm] = sum(iterations)
     assert totals[True] < 0.7 * totals[False], totals
 
 
-def test_solves_are_deterministic():
+@pytest.mark.parametrize("backend", ["active-set", "osqp"])
+def test_solves_are_deterministic(backend):
     sequence = _slowly_varying_sequence(np.random.default_rng(7))
 
     def run(qp):
         xs = [_solve(qp, problem) for problem in sequence]
-        return np.array(xs), qp.last_iterations
+        return np.array(xs), qp.iterations
 
-    first_qp = _pattern_qp(sequence[0])
+    first_qp = _pattern_qp(sequence[0], backend=backend)
     xs_a, it_a = run(first_qp)
-    xs_b, it_b = run(_pattern_qp(sequence[0]))
+    xs_b, it_b = run(_pattern_qp(sequence[0], backend=backend))
     np.testing.assert_array_equal(xs_a, xs_b)
     assert it_a == it_b
     # reset() restores the state of a fresh solver, so the rerun is bit-identical too.
@@ -368,15 +382,27 @@ def test_solves_are_deterministic():
     np.testing.assert_array_equal(xs_a, xs_c)
 
 
-def test_cold_solves_do_not_depend_on_history():
+@pytest.mark.parametrize("backend", ["active-set", "osqp"])
+def test_cold_solves_do_not_depend_on_history(backend):
     problem = _controller_like_problem(np.random.default_rng(8))
     other = _controller_like_problem(np.random.default_rng(9))
-    qp = _pattern_qp(problem, warm_start=False)
+    qp = _pattern_qp(problem, warm_start=False, backend=backend)
     x_first = _solve(qp, problem)
-    iterations_first = qp.last_iterations
+    iterations_first = qp.iterations
     _solve(qp, other)
     np.testing.assert_array_equal(_solve(qp, problem), x_first)
-    assert qp.last_iterations == iterations_first
+    assert qp.iterations == iterations_first
+
+
+def test_backends_agree():
+    rng = np.random.default_rng(12)
+    problem = _controller_like_problem(rng)
+    qps = {backend: _pattern_qp(problem, backend=backend) for backend in ("active-set", "osqp")}
+    for _ in range(100):
+        problem = _controller_like_problem(rng, force_weight=10.0 ** rng.uniform(-4, 0))
+        xs = {backend: _solve(qp, problem) for backend, qp in qps.items()}
+        assert _rel_err(xs["osqp"], xs["active-set"]) < 1e-6
+        np.testing.assert_array_equal(qps["osqp"].active, qps["active-set"].active)
 
 
 def test_inequality_qp_rejects_bad_patterns():

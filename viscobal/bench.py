@@ -94,47 +94,85 @@ def bench_sim_startup_cached(runs: int) -> list[float]:
     return out
 
 
-def bench_controller_step(name: str, runs: int, noisy: bool = True) -> list[float]:
-    """One ``compute`` of controller ``name`` (gain set 3) in closed loop on medium ground.
+GROUNDS = ("soft", "medium", "stiff")
+
+
+def bench_controller_step(name: str, runs: int, noisy: bool = True) -> tuple[list[float], dict]:
+    """Each ``compute`` of controller ``name`` (gain set 3) over whole 6 s episodes on the 3 grounds.
 
     ``noisy``: the paper's noisy configuration (sensor noise, the momentum EKF inside the
     controller, 30 Hz torque filter, Coulomb friction), the real-time-relevant case; otherwise
     the noiseless one (estimates = measurements). Only ``compute`` is timed, EKF update
-    included, one call per run (50 x ``runs`` consecutive control steps), so that the p90
-    shows the rare steps whose QP falls back to OSQP.
-    """
-    import numpy as np
+    included; an episode that falls or ends on a controller failure is timed up to there.
+    ``max(1, runs // 60)`` passes over the three grounds.
 
+    Returns:
+        (seconds per call, extra fields): ``p99_us``, ``max_us``, ``max_iterations`` (the
+        largest active-set iteration count of any of the controller's QPs in any solve),
+        ``over_1ms`` (calls above 1 ms of wall time), ``over_1ms_cpu`` (of those, the calls that
+        also took more than 1 ms of the thread's CPU time: the controller's own work; the rest
+        are the OS descheduling the process) and ``over_1ms_max_iterations`` (the largest QP
+        iteration count at a call above 1 ms of wall time).
+    """
+    from controllers.errors import ControllerFailure
     from controllers.registry import make_controller
     from eval.grid import estimator_for
+    from viscobal_env.falls import FallCriteria
     from viscobal_env.scenarios import scenario
 
-    sc = scenario("medium-noisy" if noisy else "medium")
-    sim = Simulator(sc.sim_config())
-    sensors = sc.sensors(sim.model)
-    rng = np.random.default_rng(0)
-    gain_index = min(3, _n_gain_sets(name, sc.alpha) - 1)
-    ctrl = make_controller(name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=estimator_for(sc))
+    wall, slow_cpu, slow_iterations, iterations = [], 0, 0, 0
+    fall = FallCriteria()
+    clock, thread = time.perf_counter_ns, time.thread_time_ns
+    for _ in range(max(1, runs // 60)):
+        for ground in GROUNDS:
+            sc = scenario(f"{ground}-noisy" if noisy else ground)
+            sim = Simulator(sc.sim_config())
+            sensors = sc.sensors(sim.model)
+            rng = np.random.default_rng(0)
+            gain_index = min(3, _n_gain_sets(name, sc.alpha) - 1)
+            ctrl = make_controller(
+                name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=estimator_for(sc)
+            )
+            sim.reset()
+            meas = _measure(sim, sensors, rng)
+            warm = make_controller(
+                name, gain_index=gain_index, alpha=sc.alpha, model=sim.model, estimator=estimator_for(sc)
+            )
+            warm.reset(meas)
+            for _ in range(20):  # a throw-away copy loads the compiled kernels before the timed run
+                warm.compute(meas)
+            ctrl.reset(meas)
+            for _ in range(6000):
+                meas = _measure(sim, sensors, rng)
+                c0, t0 = thread(), clock()
+                try:
+                    tau = ctrl.compute(meas)
+                except ControllerFailure:
+                    break
+                t1, c1 = clock(), thread()
+                wall.append((t1 - t0) * 1e-9)
+                if t1 - t0 > 1_000_000:
+                    slow_cpu += c1 - c0 > 1_000_000
+                    slow_iterations = max(slow_iterations, max(qp.iterations for qp in ctrl.qps.values()))
+                if not sim.step(tau) or fall.why_fallen(sim.q, sim.terms.com[1]):
+                    break
+            iterations = max(iterations, max(qp.iterations_max for qp in ctrl.qps.values()))
+    times = np.asarray(wall) * 1e6
+    return wall, {
+        "p99_us": round(float(np.percentile(times, 99)), 3),
+        "max_us": round(float(times.max()), 3),
+        "max_iterations": int(iterations),
+        "over_1ms": int(np.sum(times > 1000.0)),
+        "over_1ms_cpu": int(slow_cpu),
+        "over_1ms_max_iterations": int(slow_iterations),
+    }
 
-    def measure():
-        if sensors is None:
-            return exact_measurement(sim.time, sim.q, sim.v, sim.f, sim.df)
-        return sensors.measure(sim.time, sim.q, sim.v, sim.f, sim.df, rng)
 
-    out = []
-    calls = 50 * runs
-    while len(out) < calls:
-        sim.reset()
-        ctrl.reset(measure())
-        for _ in range(2000):  # 2 s per episode, then restart from the initial state
-            meas = measure()
-            t0 = time.perf_counter()
-            tau = ctrl.compute(meas)
-            out.append(time.perf_counter() - t0)
-            sim.step(tau)
-            if len(out) == calls:
-                break
-    return out
+def _measure(sim, sensors, rng):
+    """What the controller sees: the exact state, or the sensor model's noisy reading."""
+    if sensors is None:
+        return exact_measurement(sim.time, sim.q, sim.v, sim.f, sim.df)
+    return sensors.measure(sim.time, sim.q, sim.v, sim.f, sim.df, rng)
 
 
 def _n_gain_sets(name: str, alpha: float) -> int:
@@ -146,7 +184,7 @@ def _n_gain_sets(name: str, alpha: float) -> int:
 def _controller_suite() -> dict[str, Callable[[int], list[float]]]:
     from controllers.registry import CONTROLLERS
 
-    suite = {}
+    suite = {"sim_control_step": bench_sim_control_step}  # the reference, in the same process
     for name in CONTROLLERS:
         suite[f"controller_{name}_step"] = lambda runs, name=name: bench_controller_step(name, runs, noisy=True)
         suite[f"controller_{name}_step_noiseless"] = lambda runs, name=name: bench_controller_step(
@@ -282,19 +320,25 @@ def run_suite(suite: str, runs: int = 60, as_json: bool = False, stream=None) ->
     stream = stream if stream is not None else sys.stdout
     results = []
     for name, fn in suites[suite].items():
-        times = np.asarray(fn(runs)) * 1e6
+        result = fn(runs)
+        extra = {}
+        if isinstance(result, tuple):  # (times, extra fields of this benchmark)
+            result, extra = result
+        times = np.asarray(result) * 1e6
         row = {
             "name": name,
             "median_us": round(float(np.median(times)), 3),
             "p90_us": round(float(np.percentile(times, 90)), 3),
             "runs": int(times.size),
+            **extra,
         }
         results.append(row)
         if as_json:
             print(json.dumps(row), file=stream, flush=True)
         else:
             print(
-                f"{name:<24} median {row['median_us']:>14.3f} us   p90 {row['p90_us']:>14.3f} us   runs {row['runs']}",
+                f"{name:<24} median {row['median_us']:>14.3f} us   p90 {row['p90_us']:>14.3f} us   runs {row['runs']}"
+                + "".join(f"   {key} {value}" for key, value in extra.items()),
                 file=stream,
                 flush=True,
             )
