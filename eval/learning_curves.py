@@ -65,7 +65,9 @@ def plot_learning_curves(runs: dict[str, list[str | Path]], path: str | Path, *,
             values = np.array([[np.nan if row[key] is None else row[key] for row in log[:steps]] for log in logs])
             mean, low, high = mean_and_interval(values.astype(float))
             ax.plot(x, mean, label=f"{label} ({len(dirs)} seed{'s' if len(dirs) > 1 else ''})")
-            if len(dirs) > 1:
+            if len(dirs) > 1:  # the interval clipped to the quantity's range (costs > 0, rates in [0, 1])
+                low = np.maximum(low, 0.5 * np.nanmin(values) if log_scale else 0.0)
+                high = high if log_scale else np.minimum(high, 1.0)
                 ax.fill_between(x, low, high, alpha=0.25)
             ax.set_xlabel("timesteps")
             ax.set_ylabel(ylabel)

@@ -1,0 +1,36 @@
+"""The agents shipped in agents/trained load on a fresh clone and act like their cards say."""
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import viscobal_env  # noqa: F401  (registers the ids)
+from agents.loader import load_agent
+
+TRAINED = Path(__file__).parents[1] / "agents" / "trained"
+RUNS = sorted(p.parent for p in TRAINED.glob("*/seed-*/model.zip"))
+
+
+def test_every_shipped_agent_has_a_card_and_its_curve():
+    assert len(RUNS) >= 3
+    for run in RUNS:
+        agent = load_agent(run)
+        assert agent.card["status"] == "complete" and agent.card["command"].startswith("viscobal train ")
+        assert (run / "eval.jsonl").read_text().count("\n") >= 2
+
+
+@pytest.mark.parametrize("run", RUNS, ids=lambda p: f"{p.parent.name}-{p.name}")
+def test_a_shipped_agent_stands_a_short_episode_on_medium_ground(run):
+    agent = load_agent(run)
+    env = gym.make(agent.env_id, scenario="medium", episode_duration=1.0, **agent.env_kwargs)
+    obs, _ = env.reset(seed=0)
+    while True:
+        action, _ = agent.predict(obs, deterministic=True)
+        assert action.shape == (4,) and np.all(np.isfinite(action))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    assert truncated and not terminated, info["termination_reason"]
+    assert info["episode_state_cost"] < 0.01
