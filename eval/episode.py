@@ -113,7 +113,10 @@ def run_episode(
     Returns:
         The ``Trajectory``; ``outcome`` says whether it completed, fell, diverged, or ended
         because the controller's QP had no solution ("qp-infeasible", the reason naming the
-        constraint group) or the controller failed otherwise (``ControllerFailure``).
+        constraint group) or the controller failed otherwise ("controller-failed"). A failure
+        other than infeasibility while the robot has already fallen (``FallCriteria``, the
+        default criteria when ``fall`` is None) is the fall's: the outcome is "fell" and the
+        reason gives both.
     """
     check_positive("duration", duration, "[s]")
     if sensors is not None and rng is None:
@@ -153,8 +156,14 @@ def run_episode(
         try:
             tau = np.asarray(controller.compute(measure()), dtype=np.float64)
         except ControllerFailure as exc:
-            kind = "qp-infeasible" if isinstance(exc, QPInfeasible) else "controller-failed"
-            outcome, reason, last = kind, f"{exc} at t = {sim.time:.4f} s", i
+            fallen = (fall or FallCriteria()).why_fallen(sim.q, float(sim.terms.com[1]))
+            if isinstance(exc, QPInfeasible):
+                outcome, reason = "qp-infeasible", f"{exc} at t = {sim.time:.4f} s"
+            elif fallen:  # the robot was already lost; its QP data then stopped making sense
+                outcome, reason = "fell", f"{fallen}; then at t = {sim.time:.4f} s: {exc}"
+            else:
+                outcome, reason = "controller-failed", f"{exc} at t = {sim.time:.4f} s"
+            last = i
             break
         if tau.shape != (4,) or not np.all(np.isfinite(tau)):
             outcome, reason, last = (

@@ -105,14 +105,15 @@ def code_version() -> str:
     """The version tag of everything that determines a run's result; computed once per process.
 
     ``viscobal_env.__version__``, then the first 16 hex digits of the sha256 of the gain file's
-    bytes and of the sources' bytes (``viscobal_env/*.py``, ``controllers/*.py``, ``eval/grid.py``,
-    ``eval/metrics.py``, each hashed after its package-relative name, in name order), e.g.
+    bytes and of the sources' bytes (``viscobal_env/*.py``, ``controllers/*.py``, ``eval/episode.py``,
+    ``eval/grid.py``, ``eval/metrics.py``, each hashed after its package-relative name, in name order), e.g.
     ``"0.1.0+gains.0123456789abcdef+src.fedcba9876543210"``. Editing any of them changes it.
     """
     eval_dir = Path(__file__).parent
     sources = [
         *Path(viscobal_env.__file__).parent.glob("*.py"),
         *Path(controllers.__file__).parent.glob("*.py"),
+        eval_dir / "episode.py",
         eval_dir / "grid.py",
         eval_dir / "metrics.py",
     ]
