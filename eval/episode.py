@@ -22,6 +22,10 @@ from viscobal_env.sensors import SensorModel, exact_measurement
 from viscobal_env.sim import Simulator
 from viscobal_env.validation import check_positive
 
+#: CoM distance from its start beyond which a run has left the physics of balancing [m]: the
+#: CoM of a standing robot moves by centimetres, a fallen one by its height (~0.5 m).
+LOST_COM_DISTANCE = 1.0
+
 #: Logged signals: name -> (columns, unit). Columns are (y, z) for CoM signals and
 #: (L y, L z, R y, R z) for forces; see ``viscobal_env.robot`` for q and v.
 SIGNALS: dict[str, tuple[tuple[str, ...], str]] = {
@@ -115,8 +119,10 @@ def run_episode(
         because the controller's QP had no solution ("qp-infeasible", the reason naming the
         constraint group) or the controller failed otherwise ("controller-failed"). A failure
         other than infeasibility while the robot has already fallen (``FallCriteria``, the
-        default criteria when ``fall`` is None) is the fall's: the outcome is "fell" and the
-        reason gives both.
+        default criteria when ``fall`` is None) is the fall's: the outcome is "fell"; one while
+        the CoM is more than ``LOST_COM_DISTANCE`` from its start (launched into the air by the
+        controllers' unbounded torques, where no contact force trips the simulator's divergence
+        check) is "diverged"; the reason gives both.
     """
     check_positive("duration", duration, "[s]")
     if sensors is not None and rng is None:
@@ -157,10 +163,14 @@ def run_episode(
             tau = np.asarray(controller.compute(measure()), dtype=np.float64)
         except ControllerFailure as exc:
             fallen = (fall or FallCriteria()).why_fallen(sim.q, float(sim.terms.com[1]))
+            away = float(np.linalg.norm(sim.terms.com - logs["com"][0]))  # [m] from the start
             if isinstance(exc, QPInfeasible):
                 outcome, reason = "qp-infeasible", f"{exc} at t = {sim.time:.4f} s"
             elif fallen:  # the robot was already lost; its QP data then stopped making sense
                 outcome, reason = "fell", f"{fallen}; then at t = {sim.time:.4f} s: {exc}"
+            elif away > LOST_COM_DISTANCE:  # launched off the ground by unbounded torques
+                outcome = "diverged"
+                reason = f"the CoM is {away:.3g} m from its start; then at t = {sim.time:.4f} s: {exc}"
             else:
                 outcome, reason = "controller-failed", f"{exc} at t = {sim.time:.4f} s"
             last = i
