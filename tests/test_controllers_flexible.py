@@ -108,9 +108,9 @@ def test_noisy_pipeline_is_bit_identical_for_a_seed(name):
 @pytest.mark.parametrize("ground", ["soft", "medium", "stiff"])
 @pytest.mark.parametrize("name", ["tsid-rigid", "adm-ctrl", "tsid-adm", "tsid-flex-k"])
 def test_one_noisy_run_per_controller_and_ground_completes_cleanly(name, ground):
-    """The run ends as completed, fell, diverged or controller-failed, never with NaN."""
+    """The run ends in physics (completed, fell or diverged), never on the solver, never with NaN."""
     scores, traj, _ = closed_loop(name, 0, f"{ground}-noisy")
-    assert traj.outcome in ("completed", "diverged", "controller-failed")
+    assert traj.outcome in ("completed", "fell", "diverged"), traj.reason
     for arr in traj.signals.values():
         assert np.all(np.isfinite(arr))
 
