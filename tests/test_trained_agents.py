@@ -34,3 +34,19 @@ def test_a_shipped_agent_stands_a_short_episode_on_medium_ground(run):
             break
     assert truncated and not terminated, info["termination_reason"]
     assert info["episode_state_cost"] < 0.01
+
+
+@pytest.mark.parametrize("run", RUNS, ids=lambda p: f"{p.parent.name}-{p.name}")
+def test_a_shipped_agent_stands_six_seconds_on_medium_ground_in_most_episodes(run):
+    """Issue 12's bar for PPO from scratch: >= 80 % of evaluation episodes stand the full 6 s."""
+    agent = load_agent(run)
+    env = gym.make(agent.env_id, scenario="medium", **agent.env_kwargs)
+    standing = 0
+    for episode in range(20):
+        obs, _ = env.reset(seed=1000 + episode)
+        while True:
+            obs, _, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
+            if terminated or truncated:
+                break
+        standing += truncated and not terminated
+    assert standing >= 16, f"{standing}/20 episodes stood 6 s"

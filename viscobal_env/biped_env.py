@@ -11,40 +11,24 @@ from gymnasium import spaces
 
 from viscobal_env import env_kernels as ek
 from viscobal_env import validation
-from viscobal_env.actions import DEFAULT_TARGET_RANGE
-from viscobal_env.env_core import GIVE_UP_REASON, RobotBatch
-from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBSERVATION_STRUCTURE, TORQUE_LIMITS
-from viscobal_env.randomization import STUDY_COM_SPEED, check_options
+from viscobal_env.env_core import GIVE_UP_REASON, RobotBatch, TaskAttributes
+from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBSERVATION_STRUCTURE
+from viscobal_env.randomization import check_options
 
 __all__ = ["GIVE_UP_REASON", "OBSERVATION_STRUCTURE", "VisoElasticBalanceEnv", "as_action"]
 
 
 def as_action(action, size: int = 4) -> np.ndarray:
-    """``action`` as a C-contiguous float64 vector of ``size`` real numbers (NaN/inf are checked later).
+    """``action`` as a C-contiguous float64 vector of ``size`` real numbers (``validation.real_array``).
 
     Raises:
         TypeError: the entries are not real numbers (bool, complex, strings, objects, None).
         ValueError: the shape is not ``(size,)``.
     """
-    if type(action) is np.ndarray and action.dtype == np.float64 and action.flags.c_contiguous:
-        arr = action
-    else:
-        try:
-            arr = np.asarray(action)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"action must be {size} joint torques in [-1, 1], got {action!r} ({exc})") from None
-        if arr.dtype.kind not in "fiu":
-            raise TypeError(
-                f"action must hold real numbers (a float array of {size} joint torques in [-1, 1]), "
-                f"got dtype {arr.dtype} ({action!r})"
-            )
-        arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if arr.shape != (size,):
-        raise ValueError(f"action must have shape ({size},) (joint torques in [-1, 1]), got shape {arr.shape}")
-    return arr
+    return validation.real_array("action", action, (size,), "joint torques in [-1, 1]")
 
 
-class VisoElasticBalanceEnv(gym.Env):
+class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
     """Balance the reduced planar biped standing on visco-elastic (spring-damper) ground.
 
     ## Description
@@ -179,66 +163,15 @@ class VisoElasticBalanceEnv(gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
-    def __init__(
-        self,
-        *,
-        stiffness_range=(0.01, 1.0),
-        damping_ratio_range=(0.3, 0.3),
-        friction_range=(0.3, 0.3),
-        noise_probability: float = 0.0,
-        noise_scale_range=(1.0, 1.0),
-        torque_filter: bool = False,
-        coulomb: str = "off",
-        init_com_speed_range=(STUDY_COM_SPEED, STUDY_COM_SPEED),
-        random_direction: bool = False,
-        push_probability: float = 0.0,
-        push_time_range=(0.5, 3.0),
-        push_duration_range=(0.05, 0.2),
-        push_force_range=(50.0, 200.0),
-        reward_weights: Mapping[str, float] | None = None,
-        render_mode: str | None = None,
-        frame_skip: int = 20,
-        scenario: str | None = None,
-        reward: str = "bounded",
-        reward_widths: Mapping[str, float] | None = None,
-        action_mode: str = "torque",
-        action_scale: float = 0.1,
-        target_range=DEFAULT_TARGET_RANGE,
-        action_smoothing: str = "none",
-        smoothing_hz: float = 20.0,
-        rate_limit: float = 20.0,
-        policy_period: int = 1,
-        episode_duration: float = 6.0,
-    ) -> None:
+    def __init__(self, *, render_mode: str | None = None, frame_skip: int = 20, **task) -> None:
         frame_skip = validation.integer("frame_skip (control steps per rendered frame)", frame_skip, 1)
         if render_mode is not None:
             validation.choice("render_mode", render_mode, self.metadata["render_modes"])
         #: The shared core, a batch of one robot: every step is one compiled call on its rows.
-        self.core = core = RobotBatch(
-            1, stiffness_range=stiffness_range, damping_ratio_range=damping_ratio_range, friction_range=friction_range,
-            noise_probability=noise_probability, noise_scale_range=noise_scale_range, torque_filter=torque_filter,
-            coulomb=coulomb, init_com_speed_range=init_com_speed_range, random_direction=random_direction,
-            push_probability=push_probability, push_time_range=push_time_range,
-            push_duration_range=push_duration_range, push_force_range=push_force_range,
-            reward_weights=reward_weights, scenario=scenario, reward=reward, reward_widths=reward_widths,
-            action_mode=action_mode, action_scale=action_scale, target_range=target_range,
-            action_smoothing=action_smoothing, smoothing_hz=smoothing_hz, rate_limit=rate_limit,
-            policy_period=policy_period, episode_duration=episode_duration,
-        )  # fmt: skip
-        self.randomization = core.randomization
-        self.reward = core.reward
-        self.reward_weights = core.reward.weights
-        self.actions = core.actions_map
-        self.policy_period = core.policy_period
-        self.episode_steps = core.episode_steps
-        self.fall = core.fall
-        self.model = core.model
+        self.core = RobotBatch(1, **task)
         self.render_mode = render_mode
         self.frame_skip = frame_skip
-        self.control_period = core.control_period
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (self.control_period * frame_skip)))}
-        self.observation_structure = dict(OBSERVATION_STRUCTURE)
-        self.torque_limits = TORQUE_LIMITS.copy()
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
         self._renderer = None

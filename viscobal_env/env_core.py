@@ -31,9 +31,9 @@ from viscobal_env import validation
 from viscobal_env.actions import ACTION_STATE_SIZE, DEFAULT_TARGET_RANGE, ActionMap, reset_action_state
 from viscobal_env.config import CONTROL_PERIOD, SimConfig
 from viscobal_env.falls import FallCriteria
-from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBS_SIZE, TORQUE_LIMITS
+from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
-from viscobal_env.randomization import STUDY_COM_SPEED, EpisodeFactors, Randomization
+from viscobal_env.randomization import EpisodeFactors, Randomization
 from viscobal_env.rewards import Reward
 from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ
 from viscobal_env.sensors import NoiseParams
@@ -66,30 +66,34 @@ _BLOCK_ENTRIES = (
 def noise_parameters(scale: float, contact_stiffness: float) -> np.ndarray:
     """The noise row of ``env_kernels.env_noisy_observation`` for the published noise times ``scale``.
 
-    The sigmas are those of ``sensors.SensorModel`` (base y, z from the force noise over the
-    contact stiffness K [N/m], base velocity, forces, force rates), then the encoder and force quanta.
+    The sigmas are ``NoiseParams.sigmas`` (those of ``sensors.SensorModel``), then the encoder
+    and force quanta.
     """
     p = NoiseParams(scale=scale)
     validation.check_positive("contact_stiffness", contact_stiffness, "[N/m]")
     row = np.zeros(ek.NOISE_PARAMS_SIZE)
-    row[ek.N_SIGMA : ek.N_SIGMA + 11] = p.scale * np.array(
-        [
-            p.force_sigma_y / contact_stiffness,
-            p.force_sigma_z / contact_stiffness,
-            p.gyro_sigma,
-            p.force_sigma_y,
-            p.force_sigma_z,
-            p.force_sigma_y,
-            p.force_sigma_z,
-            p.force_sigma_y / CONTROL_PERIOD,
-            p.force_sigma_z / CONTROL_PERIOD,
-            p.force_sigma_y / CONTROL_PERIOD,
-            p.force_sigma_z / CONTROL_PERIOD,
-        ]
-    )
+    row[ek.N_SIGMA : ek.N_SIGMA + 11] = p.sigmas(contact_stiffness)
     row[ek.N_ENCODER] = p.encoder_quantum
     row[ek.N_FORCE_QUANTUM : ek.N_FORCE_QUANTUM + 4] = [p.force_quantum_y, p.force_quantum_z] * 2
     return row
+
+
+class TaskAttributes:
+    """The task settings of an env built on a ``RobotBatch`` (``self.core``), read-only."""
+
+    core: RobotBatch
+
+    randomization = property(lambda self: self.core.randomization, doc="The ``Randomization``.")
+    reward = property(lambda self: self.core.reward, doc="The ``Reward``.")
+    reward_weights = property(lambda self: self.core.reward.weights, doc="The reward weights.")
+    actions = property(lambda self: self.core.actions_map, doc="The ``ActionMap`` of the inner loop.")
+    policy_period = property(lambda self: self.core.policy_period, doc="Control steps per action.")
+    episode_steps = property(lambda self: self.core.episode_steps, doc="Control steps per episode.")
+    fall = property(lambda self: self.core.fall, doc="The ``FallCriteria``.")
+    model = property(lambda self: self.core.model, doc="The ``BipedModel``.")
+    control_period = property(lambda self: self.core.control_period, doc="The control period [s].")
+    torque_limits = property(lambda self: self.core.torque_limits, doc="Torques at action +-1.")
+    observation_structure = property(lambda self: dict(OBSERVATION_STRUCTURE), doc="Observation slices.")
 
 
 class RobotBatch:
@@ -97,8 +101,13 @@ class RobotBatch:
 
     Args:
         num_robots: N >= 1.
-        **task: the env's task arguments (``biped_env.VisoElasticBalanceEnv`` without
-            ``render_mode`` and ``frame_skip``), validated as the env validates them.
+        reward, reward_weights, reward_widths: ``rewards.Reward``.
+        action_mode, action_scale, target_range, action_smoothing, smoothing_hz, rate_limit:
+            ``actions.ActionMap``.
+        policy_period: control steps per action, in [1, 1000].
+        episode_duration: the time limit [s].
+        **randomization: the fields of ``randomization.Randomization`` (the ranges, probabilities,
+            flags and ``scenario``); an unknown name is a ``TypeError``.
 
     Per robot i: ``reset_robot(i, rng, options)`` starts an episode; ``actions[i]`` holds the
     next action, ``run(mask)`` steps the robots of ``mask`` (their actions must be finite) and
@@ -111,22 +120,8 @@ class RobotBatch:
         self,
         num_robots: int = 1,
         *,
-        stiffness_range=(0.01, 1.0),
-        damping_ratio_range=(0.3, 0.3),
-        friction_range=(0.3, 0.3),
-        noise_probability: float = 0.0,
-        noise_scale_range=(1.0, 1.0),
-        torque_filter: bool = False,
-        coulomb: str = "off",
-        init_com_speed_range=(STUDY_COM_SPEED, STUDY_COM_SPEED),
-        random_direction: bool = False,
-        push_probability: float = 0.0,
-        push_time_range=(0.5, 3.0),
-        push_duration_range=(0.05, 0.2),
-        push_force_range=(50.0, 200.0),
-        reward_weights: Mapping[str, float] | None = None,
-        scenario: str | None = None,
         reward: str = "bounded",
+        reward_weights: Mapping[str, float] | None = None,
         reward_widths: Mapping[str, float] | None = None,
         action_mode: str = "torque",
         action_scale: float = 0.1,
@@ -136,16 +131,12 @@ class RobotBatch:
         rate_limit: float = 20.0,
         policy_period: int = 1,
         episode_duration: float = 6.0,
+        **randomization,
     ) -> None:
         n = validation.integer("num_robots", num_robots, 1)
         self.num_robots = n
-        self.randomization = Randomization(
-            stiffness_range=stiffness_range, damping_ratio_range=damping_ratio_range, friction_range=friction_range,
-            noise_probability=noise_probability, noise_scale_range=noise_scale_range, torque_filter=torque_filter,
-            coulomb=coulomb, init_com_speed_range=init_com_speed_range, random_direction=random_direction,
-            push_probability=push_probability, push_time_range=push_time_range,
-            push_duration_range=push_duration_range, push_force_range=push_force_range, scenario=scenario,
-        )  # fmt: skip
+        # the randomisation's arguments (and their defaults) are the fields of ``Randomization``
+        self.randomization = Randomization(**randomization)
         self.reward = Reward(reward, reward_weights, reward_widths)
         self.actions_map = ActionMap(
             action_mode, action_scale=action_scale, target_range=target_range, smoothing=action_smoothing,

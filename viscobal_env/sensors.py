@@ -75,6 +75,29 @@ class NoiseParams:
         """
         return cls(force_sigma_y=1.3e-2, encoder_quantum=8.2e-5, force_quantum_y=1.8e-2, gyro_sigma=6.4e-3)
 
+    def sigmas(self, contact_stiffness: float) -> np.ndarray:
+        """The 11 standard deviations of one measurement's Gaussian noise, ``scale`` included.
+
+        In draw order: base y, z [m] (the force noise over the contact stiffness K [N/m]), base
+        lateral velocity [m/s], the 4 forces [N], the 4 force rates [N/s] (force noise over the
+        control period).
+        """
+        return self.scale * np.array(
+            [
+                self.force_sigma_y / contact_stiffness,
+                self.force_sigma_z / contact_stiffness,
+                self.gyro_sigma,
+                self.force_sigma_y,
+                self.force_sigma_z,
+                self.force_sigma_y,
+                self.force_sigma_z,
+                self.force_sigma_y / CONTROL_PERIOD,
+                self.force_sigma_z / CONTROL_PERIOD,
+                self.force_sigma_y / CONTROL_PERIOD,
+                self.force_sigma_z / CONTROL_PERIOD,
+            ]
+        )
+
 
 class SensorModel:
     """Applies ``NoiseParams`` to true states.
@@ -93,21 +116,7 @@ class SensorModel:
         self._true_terms = ModelTerms()
         self._noisy_terms = ModelTerms()
         p = params
-        self._sigma = p.scale * np.array(
-            [
-                p.force_sigma_y / contact_stiffness,
-                p.force_sigma_z / contact_stiffness,
-                p.gyro_sigma,
-                p.force_sigma_y,
-                p.force_sigma_z,
-                p.force_sigma_y,
-                p.force_sigma_z,
-                p.force_sigma_y / CONTROL_PERIOD,
-                p.force_sigma_z / CONTROL_PERIOD,
-                p.force_sigma_y / CONTROL_PERIOD,
-                p.force_sigma_z / CONTROL_PERIOD,
-            ]
-        )
+        self._sigma = p.sigmas(contact_stiffness)
         self._force_quantum = np.array([p.force_quantum_y, p.force_quantum_z] * 2)
 
     def measure(self, t: float, q, v, f, df, rng: np.random.Generator) -> Measurement:

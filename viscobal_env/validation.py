@@ -114,3 +114,30 @@ def mapping(name: str, value, keys) -> dict:
     if unknown:
         raise ConfigError(f"{name} keys must be among {sorted(keys)}, got unknown key(s) {unknown!r}")
     return dict(value)
+
+
+def real_array(name: str, value, shape: tuple[int, ...], meaning: str) -> np.ndarray:
+    """``value`` as a C-contiguous float64 array of ``shape`` (NaN and inf are the caller's to check).
+
+    Any real dtype is accepted (and converted); ``meaning`` says what the entries are.
+
+    Raises:
+        TypeError: the entries are not real numbers (bool, complex, strings, objects, None).
+        ValueError: ``value`` is not array-like, or its shape is not ``shape``.
+    """
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.flags.c_contiguous:
+        arr = value
+    else:
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name} must be an array of shape {shape} ({meaning}), got {value!r} ({exc})") from None
+        if arr.dtype.kind not in "fiu":
+            raise TypeError(
+                f"{name} must hold real numbers (a float array of shape {shape}: {meaning}), "
+                f"got dtype {arr.dtype} ({value!r})"
+            )
+        arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape} ({meaning}), got shape {arr.shape}")
+    return arr

@@ -55,9 +55,9 @@ from gymnasium.vector.utils import batch_space
 
 from viscobal_env import env_kernels as ek
 from viscobal_env import validation
-from viscobal_env.env_core import RobotBatch
+from viscobal_env.env_core import RobotBatch, TaskAttributes
 from viscobal_env.errors import ConfigError
-from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBSERVATION_STRUCTURE, TORQUE_LIMITS
+from viscobal_env.layout import OBS_HIGH, OBS_LOW
 from viscobal_env.randomization import check_options
 
 
@@ -125,7 +125,7 @@ class RobotView:
             self.__dict__[name] = value
 
 
-class VisoElasticBalanceVectorEnv(VectorEnv):
+class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
     """N robots of ``VisoElasticBalance-v0`` stepped together (module docstring).
 
     Args:
@@ -168,22 +168,11 @@ class VisoElasticBalanceVectorEnv(VectorEnv):
         self.autoreset_mode = mode
         self.render_mode = render_mode
         self.frame_skip = frame_skip
-        self.control_period = core.control_period
         self.metadata = {
             **self.metadata,
             "autoreset_mode": mode,
-            "render_fps": int(round(1.0 / (self.control_period * frame_skip))),
+            "render_fps": int(round(1.0 / (core.control_period * frame_skip))),
         }
-        self.randomization = core.randomization
-        self.reward = core.reward
-        self.reward_weights = core.reward.weights
-        self.actions = core.actions_map
-        self.policy_period = core.policy_period
-        self.episode_steps = core.episode_steps
-        self.fall = core.fall
-        self.model = core.model
-        self.observation_structure = dict(OBSERVATION_STRUCTURE)
-        self.torque_limits = TORQUE_LIMITS.copy()
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.single_observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, n)
@@ -270,23 +259,8 @@ class VisoElasticBalanceVectorEnv(VectorEnv):
     # ---- step -------------------------------------------------------------------------------------
     def _load_actions(self, actions) -> np.ndarray:
         """Copy ``actions`` into the core's (N, 4) float64 buffer (checked like the single env's)."""
-        n = self.num_envs
         buf = self.core.actions
-        if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == (n, 4):
-            np.copyto(buf, actions)
-            return buf
-        try:
-            arr = np.asarray(actions)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"actions must be an ({n}, 4) array of joint torques in [-1, 1] ({exc})") from None
-        if arr.dtype.kind not in "fiu":
-            raise TypeError(
-                f"actions must hold real numbers (an ({n}, 4) float array of joint torques in [-1, 1]), "
-                f"got dtype {arr.dtype}"
-            )
-        if arr.shape != (n, 4):
-            raise ValueError(f"actions must have shape ({n}, 4) (joint torques in [-1, 1]), got shape {arr.shape}")
-        np.copyto(buf, arr, casting="unsafe")
+        np.copyto(buf, validation.real_array("actions", actions, buf.shape, "joint torques in [-1, 1]"))
         return buf
 
     def step(self, actions):
