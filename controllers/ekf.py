@@ -66,8 +66,11 @@ Failures are raised, never propagated as NaN: a non-finite measurement or input 
 covariance would become non-finite (overflow) raises ``FloatingPointError``, keeps the last
 finite state and sets ``MomentumEKF.nonfinite``, after which ``update`` raises until ``reset``.
 
-Implementation: one compiled kernel per step (predict + update) on a preallocated flat
-workspace; the covariance is symmetrised after each product so it stays exactly symmetric.
+Implementation: one compiled kernel per step (time check, model terms at the measured (q, v),
+predict, update) on a preallocated flat workspace; the covariance is symmetrised after each
+product so it stays exactly symmetric. The step runs the generic core specialised to n = 13,
+m = 9, H = [I_9 0] and a diagonal R: the same operations in the same order, so bit-identical
+to ``kf_predict_covariance`` / ``kf_update``, without the products by H and R.
 """
 
 from __future__ import annotations
@@ -78,7 +81,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.estimation import Estimate
+from controllers.estimation import E_COM, E_COM_VEL, E_DF, E_F, E_L, Estimate
 from viscobal_env import kernels as vk
 from viscobal_env.errors import DimensionError
 from viscobal_env.jit import kernel
@@ -90,8 +93,8 @@ from viscobal_env.validation import check_nonnegative, check_positive
 NX = 13
 NZ = 9
 NU = 4
-#: State layout: c (2), c' (2), l (1), f (4), f' (4).
-IC, IDC, IL, IF, IDF = 0, 2, 4, 5, 9
+#: State layout: c (2), c' (2), l (1), f (4), f' (4), that of ``Estimate.vector`` (the estimate is x).
+IC, IDC, IL, IF, IDF = E_COM, E_COM_VEL, E_L, E_F, E_DF
 
 #: Status codes of the kernels.
 STATUS_OK = 0
@@ -99,6 +102,7 @@ STATUS_NONFINITE_INNOVATION = 1  # z - H x is not finite
 STATUS_NOT_POSITIVE_DEFINITE = 2  # S = H P H^T + R has a pivot <= 0 or non-finite
 STATUS_NONFINITE_INPUT = 3  # the measurement or the input u is not finite
 STATUS_NONFINITE_POSTERIOR = 4  # the updated state or covariance is not finite
+STATUS_BAD_TIME = 5  # the measurement time is neither the previous one nor the previous one + dt
 
 # Layout of MomentumEKF's flat workspace (one array, so the step kernel has few arguments).
 _SIZES = (
@@ -118,7 +122,7 @@ _SIZES = (
     ("Wmn", 3 * NZ * NX),  # scratch of the core, (3, m, n)
     ("S", NZ * NZ),  # innovation covariance / its Cholesky factor
     ("y", NZ),  # innovation
-    ("cfg", 8),  # predict flag, dt, mass, gravity, offsets of c, c', l, p in the model terms
+    ("cfg", 5),  # time of the last measurement, dt, mass, gravity, time tolerance
 )
 _OFF = {}
 _end = 0
@@ -345,7 +349,9 @@ def kf_update(x, P, H, R, z, K, y, S, Wmn, Wnn):
 
 
 class LinearKalmanFilter:
-    """The linear Kalman filter on the core MomentumEKF runs: x+ = F x + b + w, z = H x + v.
+    """The linear Kalman filter on the generic core: x+ = F x + b + w, z = H x + v.
+
+    (MomentumEKF runs the core specialised to its sizes, with bit-identical results.)
 
     Args:
         F: transition matrix (n, n).
@@ -471,17 +477,121 @@ def fill_angular_row(F, x, p, dt):
         F[IL, IDF + 2 * i + 1] = dt2h * ay
 
 
+# ---- MomentumEKF's step: the linear core specialised to its sizes and to H = [I_9 0], R diagonal ----
+# Same operations in the same order as kf_predict_covariance / kf_update (bit-identical results),
+# without the products by H and R (selections and row scalings) and with constant loop bounds.
 @kernel
-def _ekf_step(ws, terms, f_meas, u):
-    """One predict(optional)+update step on MomentumEKF's flat workspace ``ws``.
+def _product_13(A, B, out):
+    """Product out = A B of (13, 13) matrices, skipping zero entries of A; out must not alias A or B."""
+    for i in range(NX):
+        for j in range(NX):
+            out[i, j] = 0.0
+        for k in range(NX):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(NX):
+                    out[i, j] += a * B[k, j]
 
-    Builds z = (c, c', l, f_meas) and p from the model terms, works on candidate copies
-    (xn, Pn) and commits them to (x, P, out) only if everything stayed finite. The scalars
-    live in ``ws`` (few arguments: each one costs dispatch time).
+
+@kernel
+def _transpose_13(A, out):
+    """Transpose out = A^T of a (13, 13) matrix."""
+    for i in range(NX):
+        for j in range(NX):
+            out[j, i] = A[i, j]
+
+
+@kernel
+def _predict_covariance_13(P, F, Q, W0, W1):
+    """``kf_predict_covariance`` for n = 13: P <- F P F^T + Q in place (W0, W1 scratch (13, 13))."""
+    _product_13(F, P, W0)
+    _transpose_13(W0, W1)
+    _product_13(F, W1, P)
+    for i in range(NX):
+        for j in range(NX):
+            P[i, j] += Q[i, j]
+    _symmetrize(P)
+
+
+@kernel
+def _gain_13(x, P, R, z, K, y, S, KT):
+    """The first half of ``kf_update`` for H = [I_9 0] (9, 13): innovation, gain, state.
+
+    H x, H P and H P H^T are selections of x and P. Fills y, S (Cholesky factor), K^T (9, 13)
+    and K, updates x. Returns ``STATUS_OK``, or the ``kf_update`` failure code (x unchanged).
+    """
+    for r in range(NZ):
+        s = z[r] - x[r]
+        if not math.isfinite(s):
+            return STATUS_NONFINITE_INNOVATION
+        y[r] = s
+    for i in range(NZ):
+        for j in range(NZ):
+            S[i, j] = R[i, j] + P[j, i]  # R + H P H^T
+    if not _cholesky_in_place(S):
+        return STATUS_NOT_POSITIVE_DEFINITE
+    for r in range(NZ):
+        for j in range(NX):
+            KT[r, j] = P[r, j]  # H P
+    _cholesky_solve_rows(S, KT)  # K^T = S^-1 H P
+    for i in range(NX):
+        for r in range(NZ):
+            K[i, r] = KT[r, i]
+    for r in range(NZ):
+        a = y[r]
+        for i in range(NX):
+            x[i] += a * KT[r, i]
+    return STATUS_OK
+
+
+@kernel
+def _joseph_13(P, R, K, KT, A, AP, T):
+    """The second half of ``kf_update``: P <- A P A^T + K R K^T, A = I - K H = I - [K 0], R diagonal.
+
+    R K^T scales the rows of K^T. A, AP and T (13, 13) are scratch.
+    """
+    for i in range(NX):
+        for j in range(NX):
+            d = 1.0 if i == j else 0.0
+            A[i, j] = d - K[i, j] if j < NZ else d
+    _product_13(A, P, AP)
+    _transpose_13(AP, T)
+    _product_13(A, T, P)
+    for r in range(NZ):  # R K^T (into AP, free again)
+        d = R[r, r]
+        for j in range(NX):
+            AP[r, j] = d * KT[r, j]
+    for i in range(NX):  # P += K (R K^T)
+        for r in range(NZ):
+            a = K[i, r]
+            if a != 0.0:
+                for j in range(NX):
+                    P[i, j] += a * AP[r, j]
+    _symmetrize(P)
+
+
+@kernel
+def _ekf_step(ws, model_params, q, v, f_meas, u, t, terms):
+    """One MomentumEKF step on its flat workspace ``ws``: time check, model terms, predict, update.
+
+    Decides from t and the previous time whether to predict (``STATUS_BAD_TIME`` if t is
+    neither), fills ``terms`` (``rigid_body_terms`` at (q, v), full), builds z = (c, c', l,
+    f_meas) and p from them, works on candidate copies (xn, Pn) and commits them to
+    (x, P, out) and the time only if everything stayed finite. One call per step: each call
+    and each argument costs dispatch time.
 
     Returns:
-        A ``STATUS_*`` code.
+        (``STATUS_*`` code, the filtered angular momentum, the base angle atan2(q[3], q[2])).
     """
+    t_last, dt, mass, gravity, t_tol = ws[_CFG], ws[_CFG + 1], ws[_CFG + 2], ws[_CFG + 3], ws[_CFG + 4]
+    gap = t - t_last
+    if abs(gap) <= t_tol:
+        predict = False
+    elif abs(gap - dt) <= t_tol:
+        predict = True
+    else:
+        return STATUS_BAD_TIME, 0.0, 0.0
+    vk.rigid_body_terms(model_params, q, v, True, terms)
     x = ws[_X : _X + NX]
     P = ws[_P : _P + NX * NX].reshape((NX, NX))
     F = ws[_F : _F + NX * NX].reshape((NX, NX))
@@ -489,55 +599,46 @@ def _ekf_step(ws, terms, f_meas, u):
     p = ws[_PF : _PF + 4]
     xn = ws[_XN : _XN + NX]
     Pn = ws[_PN : _PN + NX * NX].reshape((NX, NX))
-    predict = ws[_CFG] != 0.0
-    dt, mass, gravity = ws[_CFG + 1], ws[_CFG + 2], ws[_CFG + 3]
-    off_com, off_vcom, off_l, off_pf = int(ws[_CFG + 4]), int(ws[_CFG + 5]), int(ws[_CFG + 6]), int(ws[_CFG + 7])
     for j in range(2):
-        z[IC + j] = terms[off_com + j]
-        z[IDC + j] = terms[off_vcom + j]
-    z[IL] = terms[off_l]
+        z[IC + j] = terms[vk.OFF_COM + j]
+        z[IDC + j] = terms[vk.OFF_VCOM + j]
+    z[IL] = terms[vk.OFF_L]
     for j in range(4):
         z[IF + j] = f_meas[j]
-        p[j] = terms[off_pf + j]
+        p[j] = terms[vk.OFF_PF + j]
     finite = True
     for j in range(NZ):
         finite = finite and math.isfinite(z[j])
     for j in range(4):
         finite = finite and math.isfinite(p[j]) and math.isfinite(u[j])
     if not finite:
-        return STATUS_NONFINITE_INPUT
+        return STATUS_NONFINITE_INPUT, 0.0, 0.0
     Wnn = ws[_WNN : _WNN + 3 * NX * NX].reshape((3, NX, NX))
     Pn[:, :] = P
     if predict:
         fill_angular_row(F, x, p, dt)
         predict_state(x, u, p, dt, mass, gravity, xn)
-        kf_predict_covariance(Pn, F, ws[_Q : _Q + NX * NX].reshape((NX, NX)), Wnn)
+        _predict_covariance_13(Pn, F, ws[_Q : _Q + NX * NX].reshape((NX, NX)), Wnn[0], Wnn[1])
     else:
         xn[:] = x
-    status = kf_update(
-        xn,
-        Pn,
-        ws[_H : _H + NZ * NX].reshape((NZ, NX)),
-        ws[_R : _R + NZ * NZ].reshape((NZ, NZ)),
-        z,
-        ws[_K : _K + NX * NZ].reshape((NX, NZ)),
-        ws[_Y : _Y + NZ],
-        ws[_S : _S + NZ * NZ].reshape((NZ, NZ)),
-        ws[_WMN : _WMN + 3 * NZ * NX].reshape((3, NZ, NX)),
-        Wnn,
-    )
+    R = ws[_R : _R + NZ * NZ].reshape((NZ, NZ))
+    K = ws[_K : _K + NX * NZ].reshape((NX, NZ))
+    KT = ws[_WMN : _WMN + NZ * NX].reshape((NZ, NX))
+    status = _gain_13(xn, Pn, R, z, K, ws[_Y : _Y + NZ], ws[_S : _S + NZ * NZ].reshape((NZ, NZ)), KT)
     if status != STATUS_OK:
-        return status
+        return status, 0.0, 0.0
+    _joseph_13(Pn, R, K, KT, Wnn[0], Wnn[1], Wnn[2])
     for j in range(NX):
         if not math.isfinite(xn[j]):
-            return STATUS_NONFINITE_POSTERIOR
+            return STATUS_NONFINITE_POSTERIOR, 0.0, 0.0
         for k in range(NX):
             if not math.isfinite(Pn[j, k]):
-                return STATUS_NONFINITE_POSTERIOR
+                return STATUS_NONFINITE_POSTERIOR, 0.0, 0.0
     x[:] = xn
     P[:, :] = Pn
     ws[_OUT : _OUT + NX] = xn
-    return STATUS_OK
+    ws[_CFG] = t
+    return STATUS_OK, xn[IL], math.atan2(q[3], q[2])
 
 
 _STATUS_TEXT = {
@@ -583,16 +684,31 @@ class MomentumEKF:
         self._out = ws[_OUT : _OUT + NX]
         self._fill_constant_matrices()
         self._zero_u = np.zeros(NU)
-        ws[_CFG + 1 : _CFG + 8] = [params.dt, self.mass, self.gravity, vk.OFF_COM, vk.OFF_VCOM, vk.OFF_L, vk.OFF_PF]
-        self._t_last = 0.0
-        self._t_tol = 1e-6 * params.dt  # [s] two times closer than this are the same instant
+        # time of the last measurement, dt, m, |g|, and the tolerance within which two times are the same instant
+        ws[_CFG : _CFG + 5] = [0.0, params.dt, self.mass, self.gravity, 1e-6 * params.dt]
         self._is_reset = False
+        self._ready = False  # reset and not non-finite: update may run
+        self._nonfinite = False
         self.steps = 0
-        self.nonfinite = False
         out = self._out
         self._estimate = Estimate(
-            self.terms, out[IC : IC + 2], out[IDC : IDC + 2], 0.0, out[IF : IF + 4], out[IDF : IDF + 4], 0.0
+            self.terms, out[IC : IC + 2], out[IDC : IDC + 2], 0.0, out[IF : IF + 4], out[IDF : IDF + 4], 0.0, out
         )
+
+    @property
+    def nonfinite(self) -> bool:
+        """True once a step produced a non-finite state or covariance, until ``reset``."""
+        return self._nonfinite
+
+    @nonfinite.setter
+    def nonfinite(self, value: bool) -> None:
+        self._nonfinite = bool(value)
+        self._ready = self._is_reset and not self._nonfinite
+
+    @property
+    def _t_last(self) -> float:
+        """Time of the last fused measurement [s]."""
+        return float(self._ws[_CFG])
 
     def _fill_constant_matrices(self) -> None:
         """F's linear blocks, Q, H and R (docs/model.md §4.1)."""
@@ -640,12 +756,12 @@ class MomentumEKF:
         x[IF : IF + 4] = meas.f
         x[IDF : IDF + 4] = 0.0
         if not np.all(np.isfinite(x)):
-            self._is_reset = False
+            self._is_reset = self._ready = False
             raise ValueError(f"MomentumEKF.reset: the initial state (c, c', l, f, f') is not finite: {x.tolist()}")
         self._P[:] = self.params.sigma_p0**2 * np.eye(NX)
         self._K[:] = 0.0
         self._out[:] = x
-        self._t_last = float(meas.t)
+        self._ws[_CFG] = float(meas.t)
         self._is_reset = True
         self.steps = 0
         self.nonfinite = False
@@ -671,45 +787,47 @@ class MomentumEKF:
             FloatingPointError: the step produced a non-finite state or covariance (sets
                 ``nonfinite``), or ``nonfinite`` was already set.
         """
-        step = self.steps + 1
-        if not self._is_reset:
-            raise RuntimeError("MomentumEKF.update called before reset(meas)")
-        if self.nonfinite:
-            raise FloatingPointError(
-                f"MomentumEKF step {step} (t = {meas.t:.6g} s): the filter became non-finite earlier; call reset()"
-            )
-        gap = float(meas.t) - self._t_last
-        if abs(gap) <= self._t_tol:
-            predict = False
-        elif abs(gap - self.params.dt) <= self._t_tol:
-            predict = True
-        else:
-            raise ValueError(
-                f"MomentumEKF step {step}: measurement time {meas.t!r} s is {gap!r} s after the previous one; "
-                f"expected 0 or dt = {self.params.dt!r} s"
-            )
+        if not self._ready:
+            self._raise_not_ready(meas)
         if u is None:
             u = self._zero_u
         else:
             u = np.asarray(u, dtype=np.float64)
             if u.shape != (NU,):
                 raise DimensionError(f"u must have shape (4,) [N/s^2], got shape {u.shape}")
-        terms = self.model.compute(meas.q, meas.v, self.terms, full=True)
         f_meas = np.asarray(meas.f, dtype=np.float64)
-        self._ws[_CFG] = 1.0 if predict else 0.0
-        status = _ekf_step(self._ws, terms.buffer, f_meas, u)
+        status, ang_mom, theta = _ekf_step(
+            self._ws, self.model.packed, meas.q, meas.v, f_meas, u, meas.t, self.terms.buffer
+        )
         if status != STATUS_OK:
-            where = f"MomentumEKF step {step} (t = {meas.t:.6g} s)"
-            if status == STATUS_NONFINITE_INPUT:
-                raise ValueError(f"{where}: {_STATUS_TEXT[status]}: z = {self.measurement.tolist()}, u = {u.tolist()}")
-            self.nonfinite = True
-            raise FloatingPointError(f"{where}: {_STATUS_TEXT[status]}; the last finite state is kept")
-        self._t_last = float(meas.t)
-        self.steps = step
+            self._raise_failed_step(status, meas, u)
+        self.steps += 1
         est = self._estimate
-        est.ang_mom = float(self._out[IL])
-        est.theta = math.atan2(meas.q[3], meas.q[2])
+        est.ang_mom = ang_mom
+        est.theta = theta
         return est
+
+    def _raise_not_ready(self, meas: Measurement) -> None:
+        if not self._is_reset:
+            raise RuntimeError("MomentumEKF.update called before reset(meas)")
+        raise FloatingPointError(
+            f"MomentumEKF step {self.steps + 1} (t = {meas.t:.6g} s): the filter became non-finite earlier; "
+            "call reset()"
+        )
+
+    def _raise_failed_step(self, status: int, meas: Measurement, u: np.ndarray) -> None:
+        step = self.steps + 1
+        if status == STATUS_BAD_TIME:
+            gap = float(meas.t) - self._t_last
+            raise ValueError(
+                f"MomentumEKF step {step}: measurement time {meas.t!r} s is {gap!r} s after the previous one; "
+                f"expected 0 or dt = {self.params.dt!r} s"
+            )
+        where = f"MomentumEKF step {step} (t = {meas.t:.6g} s)"
+        if status == STATUS_NONFINITE_INPUT:
+            raise ValueError(f"{where}: {_STATUS_TEXT[status]}: z = {self.measurement.tolist()}, u = {u.tolist()}")
+        self.nonfinite = True
+        raise FloatingPointError(f"{where}: {_STATUS_TEXT[status]}; the last finite state is kept")
 
     # ---- inspection -----------------------------------------------------------------------------
     @property

@@ -8,12 +8,19 @@ which has the same ``reset(meas)`` / ``update(meas, u) -> Estimate`` interface.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from viscobal_env import kernels as vk
+from viscobal_env.jit import kernel
 from viscobal_env.model import BipedModel, ModelTerms
 from viscobal_env.sensors import Measurement
+
+#: Layout of ``Estimate.vector``: c (2), c' (2), l (1), f (4), f' (4) (also the EKF's state).
+E_COM, E_COM_VEL, E_L, E_F, E_DF = 0, 2, 4, 5, 9
+E_SIZE = 13
 
 
 @dataclass
@@ -26,6 +33,8 @@ class Estimate:
         ang_mom: centroidal angular momentum [kg m^2/s].
         f, df: contact forces [N] and their derivatives [N/s], (4,).
         theta: base angle [rad].
+        vector: (c, c', l, f, f') (13,), the array com, com_vel, f and df are views of (what
+            the compiled controller steps read).
     """
 
     terms: ModelTerms
@@ -35,6 +44,25 @@ class Estimate:
     f: np.ndarray
     df: np.ndarray
     theta: float
+    vector: np.ndarray
+
+
+@kernel
+def _kinematic_estimate(model_params, q, v, f, df, terms, e):
+    """Model terms at (q, v) (full) into ``terms``; e = (c, c', l, f, f') from them and the measurement.
+
+    Returns:
+        (l, the base angle atan2(q[3], q[2])).
+    """
+    vk.rigid_body_terms(model_params, q, v, True, terms)
+    for j in range(2):
+        e[E_COM + j] = terms[vk.OFF_COM + j]
+        e[E_COM_VEL + j] = terms[vk.OFF_VCOM + j]
+    e[E_L] = terms[vk.OFF_L]
+    for j in range(4):
+        e[E_F + j] = f[j]
+        e[E_DF + j] = df[j]
+    return e[E_L], math.atan2(q[3], q[2])
 
 
 class KinematicEstimator:
@@ -43,7 +71,17 @@ class KinematicEstimator:
     def __init__(self, model: BipedModel) -> None:
         self.model = model
         self.terms = ModelTerms()
-        self._estimate = Estimate(self.terms, self.terms.com, self.terms.com_vel, 0.0, np.zeros(4), np.zeros(4), 0.0)
+        e = self._vector = np.zeros(E_SIZE)
+        self._estimate = Estimate(
+            self.terms,
+            e[E_COM : E_COM + 2],
+            e[E_COM_VEL : E_COM_VEL + 2],
+            0.0,
+            e[E_F : E_F + 4],
+            e[E_DF : E_DF + 4],
+            0.0,
+            e,
+        )
 
     @property
     def latest(self) -> Estimate:
@@ -55,10 +93,14 @@ class KinematicEstimator:
 
     def update(self, meas: Measurement, u: np.ndarray | None = None) -> Estimate:
         """Kinematics at (q, v); forces as measured (``u``, the EKF's input, is not used)."""
-        self.model.compute(meas.q, meas.v, self.terms, full=True)
         est = self._estimate
-        est.ang_mom = self.terms.ang_mom
-        est.f[:] = meas.f
-        est.df[:] = meas.df
-        est.theta = float(np.arctan2(meas.q[3], meas.q[2]))
+        est.ang_mom, est.theta = _kinematic_estimate(
+            self.model.packed,
+            meas.q,
+            meas.v,
+            np.asarray(meas.f, dtype=np.float64),
+            np.asarray(meas.df, dtype=np.float64),
+            self.terms.buffer,
+            self._vector,
+        )
         return est
