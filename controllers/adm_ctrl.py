@@ -66,14 +66,15 @@ class AdmCtrl:
         self._forces = ForceDistribution(self.model, backend=qp_backend)
         self._ik = EqualityQP(4, 0)
         self.qps = {"force distribution": self._forces.qp, "ik": self._ik}
-        p = self._params = np.zeros(ck.AC_SIZE)
+        p = self._params = np.zeros(ck.AC_SIZE + ck.ACS_SIZE)  # parameters, then the state
         self._forces.write_params(p, self.gains.kp_mom, self.gains.kd_mom)
         p[ck.AC_DT] = control_period
         p[ck.AC_W_IK2] = W_POSTURE_IK**2
         p[ck.AC_POSTURE_KP] = POSTURE_KP
         p[ck.AC_REG] = QP_REGULARIZATION
         p[ck.AC_KF : ck.AC_KF + 4] = [self.gains.kf_y, self.gains.kf_z] * 2
-        self._state = np.zeros(ck.ACS_SIZE)
+        self._state = p[ck.AC_SIZE :]
+        self._tau = self._state[ck.ACS_TAU : ck.ACS_TAU + 4]
         self._compiled = self._forces.qp.compiled
         self._fd_ws = self._forces.qp.workspace
         self._ik_ws = self._ik.workspace
@@ -119,17 +120,17 @@ class AdmCtrl:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        stage = ck.STAGE_ALL if self._compiled else ck.STAGE_LOAD
-        self._step(stage, est, meas)
-        if stage == ck.STAGE_LOAD:  # the "osqp" backend solves the force QP in Python
+        if self._compiled:
+            self._step(ck.STAGE_ALL, est, meas)
+        else:  # the "osqp" backend solves the force QP in Python
+            self._step(ck.STAGE_LOAD, est, meas)
             self._forces.qp.solve_in_place()
             self._step(ck.STAGE_FINISH, est, meas)
-        return self._state[ck.ACS_TAU : ck.ACS_TAU + 4].copy()
+        return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
         failed = ck.adm_ctrl_step(
-            stage, est.terms.buffer, est.com, est.com_vel, est.ang_mom, est.f, meas.q, meas.v, self._params,
-            self._state, *self._fd_ws, *self._ik_ws,
-        )  # fmt: skip
+            stage, est.terms.buffer, est.vector, meas.q, meas.v, self._params, *self._fd_ws, *self._ik_ws
+        )
         if failed:
             (self._forces.qp, self._ik)[failed - 1].check()

@@ -8,9 +8,11 @@ STAGE_LOAD builds the inequality QP and returns, STAGE_FINISH takes its solution
 on; STAGE_ALL does everything. A step returns 0, or 1 + the index of the QP that failed (the
 caller raises through that QP's ``check``).
 
-Parameters and outputs live in one float array per controller, laid out by the ``*_``
-index constants below. Also here: the exact working-set stage of the "osqp" backend
-(``working_set_solve``). All kernels are ``viscobal_env.jit.kernel``s.
+Parameters, then outputs and state, live in one float array per controller, laid out by the
+``*_`` index constants below (the state block starts at ``*_SIZE``). The estimates come as
+``Estimate.vector`` (c, c', l, f, f'): few arguments, since each one costs dispatch time.
+Also here: the exact working-set stage of the "osqp" backend (``working_set_solve``). All
+kernels are ``viscobal_env.jit.kernel``s.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from controllers.active_set import (
     VEC_X,
     qp_solve,
 )
+from controllers.estimation import E_COM, E_COM_VEL, E_DF, E_F, E_L
 from viscobal_env import kernels as vk
 from viscobal_env.jit import kernel
 
@@ -379,8 +382,9 @@ def flex_k_cone_rows(B, f, df, Jc, Jc_dot_v, K, limit, a_max, horizon, margin, s
 
 
 # ---------------------------------------------------------------------------------------------
-# Fused control steps. ``tb`` is a ModelTerms buffer (viscobal_env.kernels offsets); com,
-# com_vel, f, df and ang_mom are the estimates; q, v, f_meas the measurement.
+# Fused control steps. ``tb`` is a ModelTerms buffer (viscobal_env.kernels offsets); ``e`` the
+# estimate vector (c, c', l, f, f'); q, v, f_meas the measurement; ``p`` the controller's
+# parameters followed by its state.
 
 
 @kernel
@@ -389,6 +393,12 @@ def _terms(tb):
     M = tb[vk.OFF_M : vk.OFF_M + 49].reshape((7, 7))
     Jc = tb[vk.OFF_JC : vk.OFF_JC + 28].reshape((4, 7))
     return M, tb[vk.OFF_H : vk.OFF_H + 7], Jc, tb[vk.OFF_DJC : vk.OFF_DJC + 4], tb[vk.OFF_PF : vk.OFF_PF + 4]
+
+
+@kernel
+def _estimates(e):
+    """Views (com, com_vel, f, df) and the value ang_mom of an estimate vector."""
+    return e[E_COM : E_COM + 2], e[E_COM_VEL : E_COM_VEL + 2], e[E_L], e[E_F : E_F + 4], e[E_DF : E_DF + 4]
 
 
 @kernel
@@ -404,15 +414,26 @@ FD_SIZE = 7
 
 
 @kernel
-def _force_distribution_load(tb, com, com_vel, ang_mom, theta, fd, mats, vecs):
-    """H, g of the force-distribution QP (its cone rows G, upper are constant)."""
+def _force_distribution_stage(stage, tb, e, q, fd, mats, vecs, ints):
+    """The force-distribution stage of Adm-Ctrl and TSID-Adm: load H, g of the QP, then solve it.
+
+    (Its cone rows G, upper are constant.) Returns 0 to go on (solved, or nothing to do at
+    STAGE_FINISH), -1 to stop after loading (STAGE_LOAD), or 1 if the solve failed.
+    """
+    if stage == STAGE_FINISH:
+        return 0
+    com, com_vel, ang_mom, _, _ = _estimates(e)
     force_distribution_terms(
-        com, com_vel, fd[FD_COM_REF : FD_COM_REF + 2], ang_mom, theta, tb[vk.OFF_AG + 2], tb[vk.OFF_PF : vk.OFF_PF + 4],
-        fd[FD_MASS], fd[FD_GRAVITY], fd[FD_KP], fd[FD_KD], fd[FD_REG], mats[MAT_H], vecs[VEC_G],
+        com, com_vel, fd[FD_COM_REF : FD_COM_REF + 2], ang_mom, math.atan2(q[3], q[2]), tb[vk.OFF_AG + 2],
+        tb[vk.OFF_PF : vk.OFF_PF + 4], fd[FD_MASS], fd[FD_GRAVITY], fd[FD_KP], fd[FD_KD], fd[FD_REG], mats[MAT_H],
+        vecs[VEC_G],
     )  # fmt: skip
+    if stage == STAGE_LOAD:
+        return -1
+    return _solve_qp(mats, vecs, ints, 0)
 
 
-# Adm-Ctrl: p[AC_*] after the force-distribution block; state s[ACS_*]
+# Adm-Ctrl: p[AC_*] after the force-distribution block; state s[ACS_*], s = p[AC_SIZE:]
 AC_DT, AC_W_IK2, AC_POSTURE_KP, AC_REG = FD_SIZE, FD_SIZE + 1, FD_SIZE + 2, FD_SIZE + 3
 AC_KF, AC_KP_POS, AC_KD_POS = FD_SIZE + 4, FD_SIZE + 8, FD_SIZE + 12  # (4,) each
 AC_SIZE = FD_SIZE + 16
@@ -421,17 +442,13 @@ ACS_SIZE = 16
 
 
 @kernel
-def adm_ctrl_step(
-    stage, tb, com, com_vel, ang_mom, f, q, v, p, s, fd_mats, fd_vecs, fd_ints, ik_mats, ik_vecs, ik_ints
-):
+def adm_ctrl_step(stage, tb, e, q, v, p, fd_mats, fd_vecs, fd_ints, ik_mats, ik_vecs, ik_ints):
     """One Adm-Ctrl step (``controllers.adm_ctrl``): force QP, admittance, per-limb IK, q_cmd, joint PD."""
-    if stage != STAGE_FINISH:
-        _force_distribution_load(tb, com, com_vel, ang_mom, math.atan2(q[3], q[2]), p, fd_mats, fd_vecs)
-        if stage == STAGE_LOAD:
-            return 0
-        status = _solve_qp(fd_mats, fd_vecs, fd_ints, 0)
-        if status:
-            return status
+    status = _force_distribution_stage(stage, tb, e, q, p, fd_mats, fd_vecs, fd_ints)
+    if status:
+        return max(status, 0)
+    f = e[E_F : E_F + 4]
+    s = p[AC_SIZE:]
     Jc = tb[vk.OFF_JC : vk.OFF_JC + 28].reshape((4, 7))
     f_des, foot_vel = s[ACS_F_DES : ACS_F_DES + 4], s[ACS_FOOT_VEL : ACS_FOOT_VEL + 4]
     x_fd = fd_vecs[VEC_X]
@@ -462,7 +479,7 @@ def adm_ctrl_step(
     return 0
 
 
-# TSID-Adm: p[TA_*] after the force-distribution block; state s[TAS_*]
+# TSID-Adm: p[TA_*] after the force-distribution block; state s[TAS_*], s = p[TA_SIZE:]
 TA_STIFFNESS, TA_KF, TA_KP_ADM, TA_KD_ADM, TA_POSITION_FORM = range(FD_SIZE, FD_SIZE + 5)
 TA_DT, TA_W_POSTURE2, TA_POSTURE_KP, TA_POSTURE_KD = range(FD_SIZE + 5, FD_SIZE + 9)
 TA_REST_DEFLECTION = FD_SIZE + 9  # (4,)
@@ -473,17 +490,13 @@ TAS_SIZE = 20
 
 
 @kernel
-def tsid_adm_step(
-    stage, tb, com, com_vel, ang_mom, f, df, q, v, f_meas, p, s, fd_mats, fd_vecs, fd_ints, mats, vecs, ints
-):
+def tsid_adm_step(stage, tb, e, q, v, f_meas, p, fd_mats, fd_vecs, fd_ints, mats, vecs, ints):
     """One TSID-Adm step (``controllers.tsid_adm``): force QP, admittance, inverse-dynamics QP."""
-    if stage != STAGE_FINISH:
-        _force_distribution_load(tb, com, com_vel, ang_mom, math.atan2(q[3], q[2]), p, fd_mats, fd_vecs)
-        if stage == STAGE_LOAD:
-            return 0
-        status = _solve_qp(fd_mats, fd_vecs, fd_ints, 0)
-        if status:
-            return status
+    status = _force_distribution_stage(stage, tb, e, q, p, fd_mats, fd_vecs, fd_ints)
+    if status:
+        return max(status, 0)
+    _, _, _, f, df = _estimates(e)
+    s = p[TA_SIZE:]
     M, h, Jc, Jc_dot_v, _ = _terms(tb)
     f_des, acc = s[TAS_F_DES : TAS_F_DES + 4], s[TAS_FOOT_ACC : TAS_FOOT_ACC + 4]
     rhs, f_eq = s[TAS_RHS : TAS_RHS + 4], s[TAS_F_EQ : TAS_F_EQ + 4]
@@ -511,7 +524,7 @@ def tsid_adm_step(
     return 0
 
 
-# TSID-Flex-K: p[FK_*]; state s[FKS_*]
+# TSID-Flex-K: p[FK_*]; state s[FKS_*], s = p[FK_SIZE:]
 FK_MASS, FK_GRAVITY, FK_STIFFNESS, FK_DT, FK_HORIZON, FK_MARGIN, FK_W_POSTURE2, FK_CONES = range(8)
 FK_POSTURE_KP, FK_POSTURE_KD = 8, 9
 FK_GAINS = 10  # (4,) kp, kd, ka, kj
@@ -530,8 +543,10 @@ FKS_SIZE = 54
 
 
 @kernel
-def flex_k_step(stage, tb, com, com_vel, ang_mom, f, df, q, v, f_meas, p, s, mats, vecs, ints):
+def flex_k_step(stage, tb, e, q, v, f_meas, p, mats, vecs, ints):
     """One TSID-Flex-K step (``controllers.tsid_flex_k``): feedback-linearisation QP with viability bounds."""
+    com, com_vel, ang_mom, f, df = _estimates(e)
+    s = p[FK_SIZE:]
     M, h, Jc, Jc_dot_v, foot_pos = _terms(tb)
     K = p[FK_STIFFNESS]
     if stage != STAGE_FINISH:
@@ -581,7 +596,7 @@ def flex_k_step(stage, tb, com, com_vel, ang_mom, f, df, q, v, f_meas, p, s, mat
     return 0
 
 
-# TSID-Rigid: p[TR_*]; state s[TRS_*]
+# TSID-Rigid: p[TR_*]; state s[TRS_*], s = p[TR_SIZE:]
 TR_KP, TR_KD, TR_W_POSTURE2, TR_POSTURE_KP, TR_POSTURE_KD, TR_W_FORCE2, TR_PAPER_FORM = range(7)
 TR_COM_REF = 7  # (2,)
 TR_H_REG = 9  # (15,)
@@ -591,8 +606,10 @@ TRS_SIZE = 11
 
 
 @kernel
-def tsid_rigid_step(stage, tb, com, com_vel, ang_mom, f, q, v, p, s, mats, vecs, ints):
+def tsid_rigid_step(stage, tb, e, q, v, p, mats, vecs, ints):
     """One TSID-Rigid step (``controllers.tsid_rigid``): CoM task QP with rigid contacts (+ paper form)."""
+    com, com_vel, ang_mom, f, _ = _estimates(e)
+    s = p[TR_SIZE:]
     M, h, Jc, Jc_dot_v, _ = _terms(tb)
     if stage != STAGE_FINISH:
         H, g = mats[MAT_H], vecs[VEC_G]

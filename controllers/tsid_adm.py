@@ -89,7 +89,7 @@ class TsidAdm:
         self._forces = ForceDistribution(self.model, backend=qp_backend)
         self._qp = EqualityQP(N_X, 11)
         self.qps = {"force distribution": self._forces.qp, "inverse dynamics": self._qp}
-        p = self._params = np.zeros(ck.TA_SIZE)
+        p = self._params = np.zeros(ck.TA_SIZE + ck.TAS_SIZE)  # parameters, then the state
         self._forces.write_params(p, gains.kp_mom, gains.kd_mom)
         half_weight = 0.5 * self.model.mass * self.model.gravity
         p[ck.TA_STIFFNESS] = contact_stiffness
@@ -105,7 +105,8 @@ class TsidAdm:
         h_reg = p[ck.TA_H_REG : ck.TA_H_REG + N_X]
         h_reg[:] = QP_REGULARIZATION
         h_reg[3:7] += W_POSTURE**2
-        self._state = np.zeros(ck.TAS_SIZE)
+        self._state = p[ck.TA_SIZE :]
+        self._tau = self._state[ck.TAS_TAU : ck.TAS_TAU + 4]
         self._compiled = self._forces.qp.compiled
         self._fd_ws = self._forces.qp.workspace
         self._ws = self._qp.workspace
@@ -135,17 +136,17 @@ class TsidAdm:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        stage = ck.STAGE_ALL if self._compiled else ck.STAGE_LOAD
-        self._step(stage, est, meas)
-        if stage == ck.STAGE_LOAD:  # the "osqp" backend solves the force QP in Python
+        if self._compiled:
+            self._step(ck.STAGE_ALL, est, meas)
+        else:  # the "osqp" backend solves the force QP in Python
+            self._step(ck.STAGE_LOAD, est, meas)
             self._forces.qp.solve_in_place()
             self._step(ck.STAGE_FINISH, est, meas)
-        return self._state[ck.TAS_TAU : ck.TAS_TAU + 4].copy()
+        return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
         failed = ck.tsid_adm_step(
-            stage, est.terms.buffer, est.com, est.com_vel, est.ang_mom, est.f, est.df, meas.q, meas.v, meas.f,
-            self._params, self._state, *self._fd_ws, *self._ws,
-        )  # fmt: skip
+            stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._fd_ws, *self._ws
+        )
         if failed:
             (self._forces.qp, self._qp)[failed - 1].check()

@@ -155,7 +155,7 @@ class TsidFlexK:
             H_pattern, C_pattern, G_pattern, groups=cone_row_groups("viability bound f''"), backend=qp_backend
         )
         self.qps = {"inverse dynamics": self._qp}
-        p = self._params = np.zeros(ck.FK_SIZE)
+        p = self._params = np.zeros(ck.FK_SIZE + ck.FKS_SIZE)  # parameters, then the state
         p[ck.FK_MASS] = self.model.mass
         p[ck.FK_GRAVITY] = self.model.gravity
         p[ck.FK_STIFFNESS] = contact_stiffness
@@ -174,7 +174,9 @@ class TsidFlexK:
         h_reg = p[ck.FK_H_REG : ck.FK_H_REG + N_X]
         h_reg[:] = QP_REGULARIZATION
         h_reg[:7] += W_POSTURE**2
-        self._state = np.zeros(ck.FKS_SIZE)
+        self._state = p[ck.FK_SIZE :]
+        self._tau = self._state[ck.FKS_TAU : ck.FKS_TAU + 4]
+        self._force_acc = self._state[ck.FKS_FORCE_ACC : ck.FKS_FORCE_ACC + 4]
         self._compiled = self._qp.compiled
         self._mats, self._vecs, self._ints = self._qp.workspace
 
@@ -186,7 +188,7 @@ class TsidFlexK:
     @property
     def last_force_acc(self) -> np.ndarray:
         """f''_d = -K (Jc v'* + Jc' v) of the latest step [N/s^2]: the EKF's next input."""
-        return self._state[ck.FKS_FORCE_ACC : ck.FKS_FORCE_ACC + 4]
+        return self._force_acc
 
     def reset(self, meas: Measurement) -> None:
         """Take the CoM at the first measurement as the reference c*; forget f''_d."""
@@ -197,18 +199,16 @@ class TsidFlexK:
 
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
-        # u = f''_d of the previous step
-        est = self.estimator.update(meas, self._state[ck.FKS_FORCE_ACC : ck.FKS_FORCE_ACC + 4])
-        stage = ck.STAGE_ALL if self._compiled else ck.STAGE_LOAD
-        self._step(stage, est, meas)
-        if stage == ck.STAGE_LOAD:  # the "osqp" backend solves in Python
+        est = self.estimator.update(meas, self._force_acc)  # u = f''_d of the previous step
+        if self._compiled:
+            self._step(ck.STAGE_ALL, est, meas)
+        else:  # the "osqp" backend solves in Python
+            self._step(ck.STAGE_LOAD, est, meas)
             self._qp.solve_in_place()
             self._step(ck.STAGE_FINISH, est, meas)
-        return self._state[ck.FKS_TAU : ck.FKS_TAU + 4].copy()
+        return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
-        if ck.flex_k_step(
-            stage, est.terms.buffer, est.com, est.com_vel, est.ang_mom, est.f, est.df, meas.q, meas.v, meas.f,
-            self._params, self._state, self._mats, self._vecs, self._ints,
-        ):  # fmt: skip
+        mats, vecs, ints = self._mats, self._vecs, self._ints
+        if ck.flex_k_step(stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, mats, vecs, ints):
             self._qp.check()

@@ -79,7 +79,7 @@ class TsidRigid:
         else:
             self._qp = EqualityQP(N_X, 11)
         self.qps = {"inverse dynamics": self._qp}
-        p = self._params = np.zeros(ck.TR_SIZE)
+        p = self._params = np.zeros(ck.TR_SIZE + ck.TRS_SIZE)  # parameters, then the state
         p[ck.TR_KP] = gains.kp
         p[ck.TR_KD] = gains.kd
         p[ck.TR_W_POSTURE2] = W_POSTURE**2
@@ -91,7 +91,8 @@ class TsidRigid:
         h_reg[:] = QP_REGULARIZATION
         h_reg[3:7] += W_POSTURE**2
         h_reg[7:11] += W_FORCE**2
-        self._state = np.zeros(ck.TRS_SIZE)
+        self._state = p[ck.TR_SIZE :]
+        self._tau = self._state[ck.TRS_TAU : ck.TRS_TAU + 4]
         self._compiled = self._qp.compiled
         self._mats, self._vecs, self._ints = self._qp.workspace
 
@@ -114,16 +115,16 @@ class TsidRigid:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        stage = ck.STAGE_ALL if self._compiled else ck.STAGE_LOAD
-        self._step(stage, est, meas)
-        if stage == ck.STAGE_LOAD:  # the "osqp" backend solves in Python
+        if self._compiled:
+            self._step(ck.STAGE_ALL, est, meas)
+        else:  # the "osqp" backend solves in Python
+            self._step(ck.STAGE_LOAD, est, meas)
             self._qp.solve_in_place()
             self._step(ck.STAGE_FINISH, est, meas)
-        return self._state[ck.TRS_TAU : ck.TRS_TAU + 4].copy()
+        return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
         if ck.tsid_rigid_step(
-            stage, est.terms.buffer, est.com, est.com_vel, est.ang_mom, est.f, meas.q, meas.v, self._params,
-            self._state, self._mats, self._vecs, self._ints,
-        ):  # fmt: skip
+            stage, est.terms.buffer, est.vector, meas.q, meas.v, self._params, self._mats, self._vecs, self._ints
+        ):
             self._qp.check()
