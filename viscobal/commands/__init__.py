@@ -37,9 +37,9 @@ def check_writable_dir(flag: str, path: Path) -> None:
 
 
 def _commands() -> tuple[Command, ...]:
-    from viscobal.commands import bench, reproduce, simulate, train, tune
+    from viscobal.commands import bench, generalise, reproduce, simulate, train, tune
 
-    return (reproduce.COMMAND, simulate.COMMAND, tune.COMMAND, bench.COMMAND, train.COMMAND)
+    return (reproduce.COMMAND, simulate.COMMAND, tune.COMMAND, bench.COMMAND, train.COMMAND, generalise.COMMAND)
 
 
 COMMANDS: tuple[Command, ...] = _commands()
