@@ -10,6 +10,14 @@ would let one seed -- one rounding-sensitive trajectory -- flip a cell. The cost
 are the means over its stable seeds (with their standard deviations). Pareto optimality (docs/model.md
 §6.5): a stable point is optimal unless another stable point of any controller in the same
 cell has both a strictly lower state cost and a strictly lower snap cost.
+
+Learned agents (rows with ``policy_kind`` "agent") aggregate the same way: a point is one agent
+(algorithm x training seed, ``gain_index`` holding the training seed) in one cell, counted stable
+by the same rule over its noise seeds, and the Pareto fronts include them. The stability table
+(the paper's comparison) counts the controllers only. ``agent_summaries`` sums an algorithm's
+points up over its training seeds: the stable fraction over all its runs, how many seeds the
+rule counts stable, and each cost's mean over those seeds with a 95 % Student-t interval over
+the per-seed means.
 """
 
 from __future__ import annotations
@@ -19,8 +27,9 @@ from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.stats
 
-from eval.grid import CONTROLLER_ORDER
+from eval.grid import AGENT_KIND, CONTROLLER_KIND, CONTROLLER_ORDER
 
 #: How a point's runs become a verdict (module docstring), as the report states it.
 STABILITY_RULE = (
@@ -62,6 +71,7 @@ class Point:
     state_cost_std: float
     snap_cost_std: float
     peak_jerk: float  # mean over seeds [m/s^3]
+    kind: str = CONTROLLER_KIND  # "controller" or "agent" (then controller = algorithm, gain_index = training seed)
 
     @property
     def stable_interval(self) -> tuple[float, float]:
@@ -75,7 +85,10 @@ class Point:
 
 
 def aggregate(rows) -> list[Point]:
-    """Points of every (scenario, controller, gain set) in ``rows``, in first-seen order."""
+    """Points of every (scenario, controller, gain set) in ``rows``, in first-seen order.
+
+    An agent's rows (``policy_kind`` "agent") give one point per (scenario, algorithm, training seed).
+    """
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for row in rows:
         groups[(row["scenario"], row["controller"], row["gain_index"])].append(row)
@@ -100,6 +113,7 @@ def aggregate(rows) -> list[Point]:
                 state_cost_std=stat("state_cost", np.std),
                 snap_cost_std=stat("snap_cost", np.std),
                 peak_jerk=stat("peak_jerk", np.mean),
+                kind=runs[0].get("policy_kind", CONTROLLER_KIND),
             )
         )
     return points
@@ -172,9 +186,14 @@ PAPER_STABILITY: dict[tuple[str, str], PaperCount] = {
 
 
 def stability_table(points: list[Point]) -> dict[tuple[str, str], dict]:
-    """Per (cell, controller): stable sets (all seeds), sets stable for some seed, total sets."""
+    """Per (cell, controller): stable sets (all seeds), sets stable for some seed, total sets.
+
+    Controllers only: agent points are left out (``agent_summaries`` sums them up).
+    """
     table: dict[tuple[str, str], dict] = {}
     for p in points:
+        if p.kind != CONTROLLER_KIND:
+            continue
         entry = table.setdefault((p.scenario, p.controller), {"stable": 0, "some_seed": 0, "sets": 0, "unstable": []})
         entry["sets"] += 1
         entry["stable"] += p.stable
@@ -185,5 +204,85 @@ def stability_table(points: list[Point]) -> dict[tuple[str, str], dict]:
 
 
 def controller_rank(name: str) -> int:
-    """Display order of the controllers."""
+    """Display order of the controllers (the paper's four only)."""
     return CONTROLLER_ORDER.index(name)
+
+
+def t_interval(values) -> tuple[float, float, float]:
+    """(mean, low, high): the 95 % Student-t interval of the mean of ``values`` (NaN bounds for < 2 values)."""
+    values = np.asarray(list(values), dtype=float)
+    if len(values) == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(values.mean())
+    if len(values) < 2:
+        return mean, math.nan, math.nan
+    half = float(scipy.stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
+    return mean, mean - half, mean + half
+
+
+@dataclass(frozen=True)
+class AgentSummary:
+    """One algorithm in one cell, over its training seeds (``agent_summaries``)."""
+
+    scenario: str
+    algorithm: str
+    points: tuple[Point, ...]  # one per training seed, in seed order
+    stable_runs: int  # stable runs over every training seed x noise seed
+    runs: int
+    state_cost: tuple[float, float, float]  # [m] (mean, low, high) over the seeds counted stable
+    snap_cost: tuple[float, float, float]  # [m/s^4] likewise
+
+    @property
+    def stable_points(self) -> list[Point]:
+        """The training seeds counted stable by ``STABILITY_RULE``."""
+        return [p for p in self.points if p.stable]
+
+    @property
+    def stable_interval(self) -> tuple[float, float]:
+        """95 % Wilson interval of the stable fraction over all runs (seeds x noise seeds pooled)."""
+        return wilson_interval(self.stable_runs, self.runs)
+
+
+def agent_summaries(points: list[Point]) -> list[AgentSummary]:
+    """Per (cell, algorithm) of the agent points, in first-seen order; every training seed is kept.
+
+    The cost intervals are over the per-seed mean costs of the seeds counted stable (a seed's cost
+    is the mean over its stable noise seeds, as for a controller's point), so with few seeds they
+    are wide; fewer than two such seeds give NaN bounds.
+    """
+    groups: dict[tuple[str, str], list[Point]] = defaultdict(list)
+    for p in points:
+        if p.kind == AGENT_KIND:
+            groups[(p.scenario, p.controller)].append(p)
+    out = []
+    for (cell, algorithm), seeds in groups.items():
+        seeds = sorted(seeds, key=lambda p: p.gain_index)
+        stable = [p for p in seeds if p.stable]
+        out.append(
+            AgentSummary(
+                scenario=cell,
+                algorithm=algorithm,
+                points=tuple(seeds),
+                stable_runs=sum(p.stable_seeds for p in seeds),
+                runs=sum(p.seeds for p in seeds),
+                state_cost=t_interval(p.state_cost for p in stable),
+                snap_cost=t_interval(p.snap_cost for p in stable),
+            )
+        )
+    return out
+
+
+def best_controller(points: list[Point], cell: str) -> Point | None:
+    """The cell's stable controller point with the lowest state cost (None if none is stable)."""
+    stable = [p for p in points if p.scenario == cell and p.kind == CONTROLLER_KIND and p.stable]
+    return min(stable, key=lambda p: p.state_cost) if stable else None
+
+
+def dominating_controllers(points: list[Point], agent: Point) -> list[Point]:
+    """The cell's stable controller points with both a strictly lower state and snap cost than ``agent``."""
+    return [
+        p
+        for p in points
+        if p.scenario == agent.scenario and p.kind == CONTROLLER_KIND and p.stable
+        and p.state_cost < agent.state_cost and p.snap_cost < agent.snap_cost
+    ]  # fmt: skip

@@ -1,11 +1,14 @@
 """The paper's figures, drawn from the results files only (``results.csv`` and the run cache).
 
 Never re-simulates: every function reads rows or cached logs and draws. A figure whose runs are
-not in the results (e.g. after ``--quick``) is skipped and reported as missing.
+not in the results (e.g. after ``--quick``) is skipped and reported as missing. Learned agents
+in the results (``viscobal reproduce --agents``) appear in Figures 6 and 8 with a marker per
+algorithm, one point per training seed, on the same Pareto fronts.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -14,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from eval.analysis import Point, pareto_optimal  # noqa: E402
-from eval.grid import FIGURE6_CELLS, FIGURE8_CELL, RunSpec  # noqa: E402
+from eval.grid import AGENT_KIND, FIGURE6_CELLS, FIGURE8_CELL, RunSpec, agent_label  # noqa: E402
 from eval.runner import cache_path, read_run  # noqa: E402
 from viscobal_env.config import CONTROL_PERIOD  # noqa: E402
 from viscobal_env.costs import snap_from_jerk  # noqa: E402
@@ -24,33 +27,67 @@ LABELS = {"tsid-rigid": "TSID-Rigid", "adm-ctrl": "Adm-Ctrl", "tsid-adm": "TSID-
 STATE_LIMITS = (4e-4, 0.07)  # [m] Figure 6 x axis
 SNAP_LIMITS = (7.0, 1.3e5)  # [m/s^4] Figure 6 y axis
 SNAP_CLIP = 1e5
+#: Learned agents' markers, per algorithm (another algorithm gets AGENT_MARKER).
+AGENT_MARKERS = {"ppo": "P", "sac": "X", "residual-ppo": "D"}
+AGENT_MARKER = "h"
+
+
+def _marker(p: Point) -> str:
+    if p.kind == AGENT_KIND:
+        return AGENT_MARKERS.get(p.controller, AGENT_MARKER)
+    return MARKERS[p.controller]
+
+
+def axis_limits(points: list[Point]) -> tuple[tuple[float, float], tuple[float, float], float]:
+    """(state limits, snap limits, snap clip) of the Pareto panels.
+
+    Figure 6's axes, widened (to the next decade of snap, or below the smallest state cost) only
+    when a stable agent point would fall outside them, so every agent point is drawn where it is.
+    """
+    agents = [p for p in points if p.kind == AGENT_KIND and p.stable and math.isfinite(p.snap_cost)]
+    state, snap, clip = STATE_LIMITS, SNAP_LIMITS, SNAP_CLIP
+    if agents and max(p.snap_cost for p in agents) > SNAP_CLIP:
+        clip = 10.0 ** math.ceil(math.log10(max(p.snap_cost for p in agents)))
+        snap = (SNAP_LIMITS[0], 1.3 * clip)
+    if agents and min(p.state_cost for p in agents) < STATE_LIMITS[0]:
+        state = (min(p.state_cost for p in agents) / 1.5, STATE_LIMITS[1])
+    return state, snap, clip
 
 
 def plot_pareto(points: list[Point], cell: str, ax) -> None:
-    """One Figure-6 panel: state cost vs snap cost, log axes, Pareto points red."""
+    """One Figure-6 panel: state cost vs snap cost, log axes, Pareto points red (agents' included)."""
     optimal = pareto_optimal(points)
+    state_limits, snap_limits, snap_clip = axis_limits(points)
     for p in points:
-        if p.scenario != cell or not p.stable or p.state_cost > STATE_LIMITS[1]:
+        if p.scenario != cell or not p.stable or p.state_cost > state_limits[1]:
             continue
         red = (p.scenario, p.controller, p.gain_index) in optimal
         ax.scatter(
-            p.state_cost, min(p.snap_cost, SNAP_CLIP), marker=MARKERS[p.controller],
-            s=60 if p.controller == "tsid-adm" else 36,
+            p.state_cost, min(p.snap_cost, snap_clip), marker=_marker(p),
+            s=60 if p.controller == "tsid-adm" or p.kind == AGENT_KIND else 36,
             color="tab:red" if red else "tab:blue", edgecolors="k", linewidths=0.4, zorder=3,
         )  # fmt: skip
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlim(*STATE_LIMITS)
-    ax.set_ylim(*SNAP_LIMITS)
+    ax.set_xlim(*state_limits)
+    ax.set_ylim(*snap_limits)
     ax.set_title(cell, fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
 
 
-def _legend(fig) -> None:
+def _legend(fig, points: list[Point]) -> None:
     handles = [
         plt.Line2D([], [], marker=m, linestyle="", color="gray", markeredgecolor="k", label=LABELS[c])
         for c, m in MARKERS.items()
     ]
+    algorithms = sorted({p.controller for p in points if p.kind == AGENT_KIND})
+    handles += [
+        plt.Line2D(
+            [], [], marker=AGENT_MARKERS.get(a, AGENT_MARKER), linestyle="", color="gray", markeredgecolor="k",
+            label=f"{agent_label(a)} (a point per training seed)",
+        )
+        for a in algorithms
+    ]  # fmt: skip
     handles += [
         plt.Line2D([], [], marker="o", linestyle="", color="tab:red", label="Pareto-optimal"),
         plt.Line2D([], [], marker="o", linestyle="", color="tab:blue", label="dominated"),
@@ -67,7 +104,7 @@ def figure6(points: list[Point], path: Path) -> Path:
         ax.set_xlabel("state cost [m]")
     for ax in axes[:, 0]:
         ax.set_ylabel("snap cost [m/s$^4$]")
-    _legend(fig)
+    _legend(fig, points)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -82,7 +119,7 @@ def figure8(points: list[Point], path: Path) -> Path:
     for ax in axes:
         ax.set_xlabel("state cost [m]")
     axes[0].set_ylabel("snap cost [m/s$^4$]")
-    _legend(fig)
+    _legend(fig, points)
     fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)

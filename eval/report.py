@@ -1,11 +1,25 @@
-"""REPORT.md: the reproduced stability table beside the paper's, Pareto fronts, deviations."""
+"""REPORT.md: the reproduced stability table beside the paper's, Pareto fronts, deviations.
+
+With learned agents in the results (``viscobal reproduce --agents``) it also has the section
+"Learned agents vs the paper's controllers" and the Pareto fronts include the agents.
+"""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
-from eval.analysis import PAPER_STABILITY, STABILITY_RULE, Point, pareto_optimal, stability_table
-from eval.grid import CONTROLLER_ORDER, FIGURE6_CELLS, FIGURE8_CELL
+from eval.analysis import (
+    PAPER_STABILITY,
+    STABILITY_RULE,
+    Point,
+    agent_summaries,
+    best_controller,
+    dominating_controllers,
+    pareto_optimal,
+    stability_table,
+)
+from eval.grid import AGENT_KIND, CONTROLLER_KIND, CONTROLLER_ORDER, FIGURE6_CELLS, FIGURE8_CELL, agent_label
 from eval.runner import atomic_write
 
 LABELS = {"tsid-rigid": "TSID-Rigid", "adm-ctrl": "Adm-Ctrl", "tsid-adm": "TSID-Adm", "tsid-flex-k": "TSID-Flex-K"}
@@ -31,6 +45,13 @@ KNOWN_DEVIATIONS = [
 def plural(n: int, noun: str, nouns: str | None = None) -> str:
     """``n`` and the noun, singular for 1: ``plural(2, "count")`` is "2 counts"."""
     return f"{n} {noun if n == 1 else (nouns or noun + 's')}"
+
+
+def point_label(p: Point) -> str:
+    """A point's name: "TSID-Adm #6" (controller, gain set) or "PPO seed 0" (agent, training seed)."""
+    if p.kind == AGENT_KIND:
+        return f"{agent_label(p.controller)} seed {p.gain_index}"
+    return f"{LABELS[p.controller]} #{p.gain_index}"
 
 
 def paper_sets(controller: str) -> int:
@@ -127,6 +148,99 @@ def _figure8_lines(points: list[Point]) -> list[str]:
     return lines
 
 
+AGENT_DIFFERENCES = (
+    "Two differences from the controllers' runs (eval/agent_episode.py): (1) the noise realisation of "
+    "a seed differs: an agent's episode runs in its Gymnasium env, which draws the sensor noise from "
+    "its own generator seeded with the seed number, so noise seed k of an agent and noise seed k of a "
+    "controller are different draws of the same noise model; (2) the CoM reference c* of the state "
+    "cost is the true CoM at the start, where a controller takes its first (noisy) measurement (the "
+    "same in the noiseless cells)."
+)
+
+
+def _interval(stat: tuple[float, float, float], digits: str = ".3g") -> str:
+    mean, low, high = stat
+    if math.isnan(mean):
+        return "–"
+    if math.isnan(low):
+        return f"{mean:{digits}} (one seed: no interval)"
+    return f"{mean:{digits}} [{low:{digits}}, {high:{digits}}]"
+
+
+def _ratio(agent: float, controller: float) -> str:
+    return f"{agent / controller:.3g}x" if math.isfinite(agent) and controller > 0 else "–"
+
+
+def agent_section(points: list[Point], optimal: set) -> list[str]:
+    """The section "Learned agents vs the paper's controllers" (every agent point of ``points``)."""
+    summaries = agent_summaries(points)
+    cells = [c for c in (*FIGURE6_CELLS, FIGURE8_CELL) if any(s.scenario == c for s in summaries)]
+    order = {c: i for i, c in enumerate(cells)}
+    summaries = sorted(summaries, key=lambda s: (order.get(s.scenario, len(order)), s.algorithm))
+    lines = [
+        "## Learned agents vs the paper's controllers",
+        "",
+        "Every trained agent (algorithm x training seed) ran the same cells with the same noise seed "
+        "numbers as the controllers, 6 s from the paper's initial state, in the env it was trained in "
+        "(its action mode and policy period), scored with the same state and snap costs over the 1 kHz "
+        f"samples. A point is (cell, agent, training seed), counted stable by the same rule: {STABILITY_RULE}. "
+        "Stable runs: over all training seeds x noise seeds, with the 95 % Wilson interval of the pooled "
+        "fraction; seeds stable: training seeds counted stable by the rule. Costs: per training seed counted "
+        "stable, the mean over its stable noise seeds (as for a controller's point); the table gives the "
+        "mean over those seeds and a 95 % Student-t interval over the per-seed means (n - 1 degrees of "
+        "freedom; with 3 seeds t = 4.30, so the interval is wide, and a lower bound below 0 is that of the "
+        "symmetric interval, not a cost). Best controller: the cell's stable "
+        "controller point with the lowest state cost; agent / controller: the ratio of the agent's mean "
+        "cost to that point's. Pareto-optimal: on the cell's front over controllers and agents together. "
+        "Every training seed is listed in the second table, none dropped.",
+        "",
+        f"{AGENT_DIFFERENCES}",
+        "",
+        "| cell | agent | stable runs [95 % interval] | seeds stable | state cost [m] | snap cost [m/s^4] "
+        "| Pareto-optimal seeds | best controller (state, snap) | agent / controller: state, snap |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in summaries:
+        low, high = s.stable_interval
+        front = [p.gain_index for p in s.points if (p.scenario, p.controller, p.gain_index) in optimal]
+        best = best_controller(points, s.scenario)
+        if best is None:
+            best_text, ratios = "none stable", "–"
+        else:
+            best_text = f"{point_label(best)} ({best.state_cost:.3g} m, {best.snap_cost:.3g} m/s^4)"
+            ratios = f"{_ratio(s.state_cost[0], best.state_cost)}, {_ratio(s.snap_cost[0], best.snap_cost)}"
+        lines.append(
+            f"| {s.scenario} | {agent_label(s.algorithm)} | {s.stable_runs}/{s.runs} [{low:.2f}, {high:.2f}] "
+            f"| {len(s.stable_points)}/{len(s.points)} | {_interval(s.state_cost)} | {_interval(s.snap_cost)} "
+            f"| {', '.join(map(str, front)) or 'none'} | {best_text} | {ratios} |"
+        )
+    lines += [
+        "",
+        "Per training seed: stable noise seeds, the seed's costs (when counted stable), Pareto membership "
+        "and the stable controller points that have both a lower state and a lower snap cost.",
+        "",
+        "| cell | agent | stable runs | state cost [m] | snap cost [m/s^4] | Pareto-optimal | dominated by |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in summaries:
+        n_controllers = sum(1 for p in points if p.scenario == s.scenario and p.kind == CONTROLLER_KIND and p.stable)
+        for p in s.points:
+            if p.stable:
+                costs = f"{p.state_cost:.3g} | {p.snap_cost:.3g}"
+                dominating = dominating_controllers(points, p)
+                names = ", ".join(point_label(d) for d in dominating[:4]) + (", ..." if len(dominating) > 4 else "")
+                dominated = f"{len(dominating)} of {n_controllers} stable controller points" + (
+                    f" ({names})" if dominating else ""
+                )
+                member = "yes" if (p.scenario, p.controller, p.gain_index) in optimal else "no"
+            else:
+                costs, dominated, member = "– (not counted stable) | –", "–", "no"
+            lines.append(
+                f"| {p.scenario} | {point_label(p)} | {p.stable_seeds}/{p.seeds} | {costs} | {member} | {dominated} |"
+            )
+    return lines
+
+
 def write_report(
     path: str | Path, points: list[Point], *, figures: list[str], missing: list[str], header: list[str],
     sensitivity: list[str] | None = None,
@@ -162,10 +276,14 @@ def write_report(
         members = [p for p in members if p.scenario == cell]
         if not members:
             continue
-        text = ", ".join(f"{LABELS[p.controller]} #{p.gain_index}" for p in members)
+        text = ", ".join(point_label(p) for p in members)
         lines.append(f"- **{cell}** ({len(members)}): {text}")
+    controllers_only = [p for p in points if p.kind == CONTROLLER_KIND]
+    controller_front = pareto_optimal(controllers_only) if len(controllers_only) < len(points) else optimal
     medium_noisy = [
-        p for p in points if p.scenario == "medium-noisy" and (p.scenario, p.controller, p.gain_index) in optimal
+        p
+        for p in controllers_only
+        if p.scenario == "medium-noisy" and (p.scenario, p.controller, p.gain_index) in controller_front
     ]
     if medium_noisy:
         counts = {c: sum(p.controller == c for p in medium_noisy) for c in CONTROLLER_ORDER}
@@ -173,8 +291,12 @@ def write_report(
         table = stability_table(points)
         full = all(e["sets"] == paper_sets(ctrl) for (cell, ctrl), e in table.items() if cell == "medium-noisy")
         note = "" if full else " (a front over a subset of the gain sets: not compared)"
+        if controller_front is not optimal:
+            note += " (the front of the controllers alone)"
         lines += ["", f"Paper, medium noisy: 7 Pareto-optimal points, 4 TSID-Rigid + 3 TSID-Adm; here: {text}{note}."]
     lines += ["", "## Figure 8: soft noisy ground without Coulomb friction", "", *_figure8_lines(points), ""]
+    if any(p.kind == AGENT_KIND for p in points):
+        lines += agent_section(points, optimal) + [""]
     lines += ["## Deviations from the paper", ""]
     lines += summary
     lines += [f"- {d}" for d in KNOWN_DEVIATIONS]

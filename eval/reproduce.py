@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import sys
 import tempfile
@@ -10,7 +11,7 @@ from pathlib import Path
 
 from eval.analysis import aggregate
 from eval.figures import TRAJECTORY_FIGURES, make_figures
-from eval.grid import DEFAULT_SEEDS, build_grid
+from eval.grid import DEFAULT_SEEDS, build_agent_grid, build_grid
 from eval.report import plural, write_report
 from eval.runner import Interrupted, Sweep, atomic_write, discard_invalid, run_grid
 from eval.sensitivity import run_sensitivity, sensitivity_lines
@@ -53,6 +54,25 @@ def provenance(sweep: Sweep, wall: float, backend: str) -> str:
     return text
 
 
+def find_agents(root: str | Path | None = None) -> list[tuple[str, int, Path]]:
+    """The trained agents to score: ``agents.loader.shipped_agents(root)`` (default the shipped ones).
+
+    Raises:
+        ConfigError: the RL extra is not installed, or there is no agent under ``root``.
+    """
+    from agents.loader import SHIPPED_DIR, shipped_agents
+
+    if importlib.util.find_spec("stable_baselines3") is None:
+        raise ConfigError('--agents needs Stable-Baselines3 to load the agents: pip install -e ".[rl]"')
+    root = Path(root) if root is not None else SHIPPED_DIR
+    found = shipped_agents(root)
+    if not found:
+        raise ConfigError(
+            f"--agents: no trained agent under {root} (expected <algorithm>/seed-<n>/ with model.zip and card.json)"
+        )
+    return found
+
+
 def reproduce(
     out: str | Path = "results",
     *,
@@ -64,6 +84,8 @@ def reproduce(
     progress: bool = True,
     sensitivity: bool = False,
     gain_scale: float = 1.0,
+    agents: bool = False,
+    agents_root: str | Path | None = None,
 ) -> dict:
     """Run the grid (valid cached runs are reused), then write results.csv, figures/ and REPORT.md.
 
@@ -73,23 +95,30 @@ def reproduce(
     ``sensitivity``, also run ``eval.sensitivity`` (TSID-Rigid on soft and medium ground for each
     model-parameter variant) and add it to the report; an existing ``sensitivity.json`` in ``out``
     is reported either way. ``gain_scale`` multiplies every gain (``RunSpec.gain_scale``): a
-    probe that no verdict hinges on rounding; ``seeds`` noise seeds per noisy point.
+    probe that no verdict hinges on rounding; ``seeds`` noise seeds per noisy point. With
+    ``agents``, every trained agent under ``agents_root`` (default ``agents/trained/``) also runs
+    the grid's cells with the same noise seeds (``eval.grid.build_agent_grid``), into the same
+    results, Figure 6 and a report section of their own.
 
     Returns:
         {"runs": number of runs, "new_runs": runs executed now, "reused": valid cache entries
         reused, "invalid": invalid cache entries recomputed, per reason, "wall_s": seconds,
-        "backend", "jobs", "report": path, "figures": written figure paths, "missing": figures
-        without data}.
+        "backend", "jobs", "agent_runs": runs of learned agents (included in "runs"), "report":
+        path, "figures": written figure paths, "missing": figures without data}.
 
     Raises:
-        ConfigError: ``out`` cannot be created or written, a bad backend argument, or an unreachable
-            ``address``.
+        ConfigError: ``out`` cannot be created or written, a bad backend argument, an unreachable
+            ``address``, or ``agents`` without Stable-Baselines3 or without any trained agent.
         SystemExit: SIGINT or SIGTERM stopped the sweep (code 128 + signal number), after a
             one-line note on stderr; finished runs stay cached for the next invocation.
     """
     out = Path(out)
     check_writable(out)
+    found = find_agents(agents_root) if agents else []
     specs = build_grid(tuple(range(seeds)), quick=quick, gain_scale=gain_scale)
+    n_controller_runs = len(specs)
+    if agents:
+        specs = [*specs, *build_agent_grid(found, tuple(range(seeds)), quick=quick)]
     t0 = time.perf_counter()
     try:
         sweep = run_grid(specs, out, jobs=jobs, backend=backend, address=address, progress=progress)
@@ -115,6 +144,7 @@ def reproduce(
         "wall_s": wall,
         "backend": backend,
         "jobs": jobs,
+        "agent_runs": len(specs) - n_controller_runs,
     }
     atomic_write(out / "timing.json", lambda fh: fh.write((json.dumps(timing, indent=2) + "\n").encode()))
     subset = "quick subset: gain sets 0, 3, 6, one seed" if quick else f"{seeds} seeds per noisy cell"
@@ -123,6 +153,13 @@ def reproduce(
         f"6 s each from the paper's initial state; results in `results.csv`, per-run logs in `runs/`.",
         provenance(sweep, wall, backend),
     ]
+    if agents:
+        names = ", ".join(f"{algorithm} seed {seed}" for algorithm, seed, _ in found)
+        header.insert(
+            1,
+            f"Of these, {len(specs) - n_controller_runs} are runs of {plural(len(found), 'learned agent')} "
+            f"({names}; `policy_kind` = agent in `results.csv`, `gain_index` = the training seed).",
+        )
     table = run_sensitivity(out, jobs=jobs) if sensitivity else None
     if table is None and (out / "sensitivity.json").exists():
         table = json.loads((out / "sensitivity.json").read_text())

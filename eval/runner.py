@@ -1,9 +1,11 @@
 """Execute grid runs locally or on a Dask cluster, with a validated on-disk cache and atomic writes.
 
 Cache: each finished run is written to ``<out>/runs/<run_id>.npz``, holding its result row (as
-JSON), its logs, and a ``meta`` record with the run's spec (the ``RunSpec`` fields), the code
-version (``code_version``: package version + hashes of the gain file and of the sources that
-determine results) and a sha256 checksum over spec, version, row and log bytes. A rerun reuses an
+JSON), its logs, and a ``meta`` record with the run's spec (the ``RunSpec`` or ``AgentSpec``
+fields), its version (``spec_version``: for a controller run ``code_version``, the package version +
+hashes of the gain file and of the sources that determine results; for an agent run also the hash
+of the agent code and of the agent's own files, so retraining it invalidates its runs) and a sha256
+checksum over spec, version, row and log bytes. A rerun reuses an
 entry only if it loads, its spec and version equal the requested ones and its checksum verifies;
 any other entry (truncated, empty, copied from another run, written by another version, edited) is
 recomputed and overwritten, and counted per reason in ``Sweep.invalid``. ``results.csv`` is
@@ -45,16 +47,20 @@ from pathlib import Path
 
 import numpy as np
 
+import agents
 import controllers
 import viscobal_env
 from controllers.registry import GAIN_FILE
-from eval.grid import RunSpec, execute
+from eval.grid import AgentSpec, RunSpec, agent_files_hash, execute
 from viscobal_env.errors import ConfigError
 
 COLUMNS = (
     "controller", "gain_index", "w_u", "alpha", "noisy", "coulomb", "seed", "stable", "state_cost", "snap_cost",
     "peak_jerk", "slip_fraction", "outcome", "reason", "scenario", "duration", "com_ref_y", "com_ref_z",
+    "policy_kind",
 )  # fmt: skip
+#: A run of the grid: a controller's (``RunSpec``) or a learned agent's (``AgentSpec``).
+Spec = RunSpec | AgentSpec
 BACKENDS = ("local", "dask")
 #: Seconds to wait for the Dask scheduler given by ``address``.
 CONNECT_TIMEOUT_S = 10.0
@@ -125,6 +131,33 @@ def code_version() -> str:
     return f"{viscobal_env.__version__}+gains.{gains[:16]}+src.{digest.hexdigest()[:16]}"
 
 
+@functools.cache
+def agent_code_version() -> str:
+    """``code_version()`` plus the first 16 hex digits of the sha256 of the agent code.
+
+    The agent code: ``agents/*.py`` and ``eval/agent_episode.py`` (hashed as ``code_version``
+    hashes its sources), e.g. ``"...+src.fedcba9876543210+agents.0123456789abcdef"``.
+    """
+    sources = [*Path(agents.__file__).parent.glob("*.py"), Path(__file__).parent / "agent_episode.py"]
+    digest = hashlib.sha256()
+    for name, path in sorted((f"{p.parent.name}/{p.name}", p) for p in sources):
+        _feed(digest, name.encode())
+        _feed(digest, path.read_bytes())
+    return f"{code_version()}+agents.{digest.hexdigest()[:16]}"
+
+
+def spec_version(spec: Spec) -> str:
+    """The version a cache entry of ``spec`` must carry to be reused.
+
+    A controller run: ``code_version()``. An agent run: ``agent_code_version()`` and the sha256 of
+    the agent's card, model and normalisation statistics (``eval.grid.agent_files_hash``), as
+    ``"...+agents.0123456789abcdef+files.<64 hex digits>"``.
+    """
+    if isinstance(spec, AgentSpec):
+        return f"{agent_code_version()}+files.{agent_files_hash(spec.run_dir)}"
+    return code_version()
+
+
 def _feed(digest, data: bytes) -> None:
     """Hash ``data`` with its length first, so that consecutive fields cannot run into each other."""
     digest.update(len(data).to_bytes(8, "little"))
@@ -143,7 +176,7 @@ def _checksum(spec: dict, version: str, row_json: str, arrays: dict[str, np.ndar
     return digest.hexdigest()
 
 
-def cache_path(out_dir: Path, spec: RunSpec) -> Path:
+def cache_path(out_dir: Path, spec: Spec) -> Path:
     """Where the result of ``spec`` is cached."""
     return Path(out_dir) / "runs" / f"{spec.run_id}.npz"
 
@@ -166,11 +199,11 @@ def atomic_write(path: Path, write: Callable[[io.BufferedWriter], None]) -> None
         raise
 
 
-def write_run(out_dir: Path, spec: RunSpec, result: dict) -> dict:
+def write_run(out_dir: Path, spec: Spec, result: dict) -> dict:
     """Cache one run's result atomically, with its spec, version and checksum; returns its row as stored."""
     row_json = json.dumps(result["row"])
     arrays = result["arrays"]
-    spec_fields, version = asdict(spec), code_version()
+    spec_fields, version = asdict(spec), spec_version(spec)
     meta = {"spec": spec_fields, "version": version, "checksum": _checksum(spec_fields, version, row_json, arrays)}
     atomic_write(
         cache_path(out_dir, spec), lambda fh: np.savez_compressed(fh, row=row_json, meta=json.dumps(meta), **arrays)
@@ -178,13 +211,14 @@ def write_run(out_dir: Path, spec: RunSpec, result: dict) -> dict:
     return json.loads(row_json)
 
 
-def read_run(out_dir: Path, spec: RunSpec) -> tuple[dict, dict[str, np.ndarray]]:
-    """The cached (row, arrays) of ``spec``, validated against ``spec`` and ``code_version()``.
+def read_run(out_dir: Path, spec: Spec) -> tuple[dict, dict[str, np.ndarray]]:
+    """The cached (row, arrays) of ``spec``, validated against ``spec`` and ``spec_version(spec)``.
 
     Raises:
         FileNotFoundError: nothing is cached for ``spec``.
         CacheError: the entry cannot be decoded, has no metadata (written before entries had
-            any), was written for another spec or by another code version, or fails its checksum.
+            any), was written for another spec or by another code version (or, for an agent run,
+            from other agent files), or fails its checksum.
     """
     path = cache_path(out_dir, spec)
     try:
@@ -204,15 +238,16 @@ def read_run(out_dir: Path, spec: RunSpec) -> tuple[dict, dict[str, np.ndarray]]
     expected = asdict(spec)
     if meta.get("spec") != expected:
         raise CacheError(path, SPEC_MISMATCH, f"expected spec {expected}, found {meta.get('spec')}")
-    if meta.get("version") != code_version():
-        raise CacheError(path, VERSION_MISMATCH, f"expected version {code_version()}, found {meta.get('version')}")
+    version = spec_version(spec)
+    if meta.get("version") != version:
+        raise CacheError(path, VERSION_MISMATCH, f"expected version {version}, found {meta.get('version')}")
     actual = _checksum(meta["spec"], meta["version"], row_json, arrays)
     if meta.get("checksum") != actual:
         raise CacheError(path, CHECKSUM_MISMATCH, f"contents hash to {actual}, recorded {meta.get('checksum')}")
     return json.loads(row_json), arrays
 
 
-def discard_invalid(out_dir: Path, spec: RunSpec) -> None:
+def discard_invalid(out_dir: Path, spec: Spec) -> None:
     """Remove the cache entry of ``spec`` if it exists but is invalid (nothing can reuse it)."""
     try:
         read_run(out_dir, spec)
@@ -245,7 +280,7 @@ def write_results_csv(path: Path, rows: Sequence[dict]) -> Path:
 def read_results_csv(path: Path) -> list[dict]:
     """Rows of ``results.csv`` with their types restored."""
     ints, bools = {"gain_index", "seed"}, {"noisy", "coulomb", "stable"}
-    strings = {"controller", "outcome", "reason", "scenario"}
+    strings = {"controller", "outcome", "reason", "scenario", "policy_kind"}
     out = []
     with open(path, newline="") as fh:
         for raw in csv.DictReader(fh):
@@ -337,7 +372,7 @@ def process_pool(jobs: int) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init, initargs=(os.getpid(),))
 
 
-def _local(todo: Sequence[RunSpec], jobs: int) -> Iterable[tuple[RunSpec, dict]]:
+def _local(todo: Sequence[Spec], jobs: int) -> Iterable[tuple[Spec, dict]]:
     if jobs == 1:
         for spec in todo:
             yield spec, execute(spec)
@@ -405,7 +440,7 @@ def _connect(address: str):
         ) from exc
 
 
-def _dask(todo: Sequence[RunSpec], jobs: int, address: str | None) -> Iterable[tuple[RunSpec, dict]]:
+def _dask(todo: Sequence[Spec], jobs: int, address: str | None) -> Iterable[tuple[Spec, dict]]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -450,14 +485,14 @@ def _interrupt_on_signals() -> Iterator[None]:
 
 
 def run_grid(
-    specs: Sequence[RunSpec],
+    specs: Sequence[Spec],
     out_dir: str | Path,
     *,
     jobs: int | None = None,
     backend: str = "local",
     address: str | None = None,
     progress: bool = True,
-    on_result: Callable[[RunSpec], None] | None = None,
+    on_result: Callable[[Spec], None] | None = None,
 ) -> Sweep:
     """Execute every spec without a valid cache entry, then write ``results.csv``.
 
@@ -488,7 +523,7 @@ def run_grid(
     if len(set(specs)) != len(specs):
         raise ConfigError("specs must be unique")
     out_dir = Path(out_dir)
-    rows: dict[RunSpec, dict] = {}
+    rows: dict[Spec, dict] = {}
     invalid: Counter[str] = Counter()
     for spec in specs:
         try:

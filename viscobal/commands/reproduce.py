@@ -35,6 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sensitivity", action="store_true", help="also rerun TSID-Rigid over the model-parameter variants"
     )
+    parser.add_argument(
+        "--agents",
+        action="store_true",
+        help="also score every shipped learned agent (agents/trained/<algorithm>/seed-<n>) on the same cells and "
+        "noise seeds: rows with policy_kind=agent, points in Figure 6, a report section (needs the rl extra)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
     result = reproduce(
         args.out, quick=args.quick, seeds=args.seeds, jobs=args.jobs, backend=args.backend, address=args.address,
-        sensitivity=args.sensitivity, gain_scale=args.gain_scale,
+        sensitivity=args.sensitivity, gain_scale=args.gain_scale, agents=args.agents,
     )  # fmt: skip
     print(f"{result['runs']} runs ({result['new_runs']} new) in {result['wall_s']:.1f} s; wrote {result['report']}")
     for missing in result["missing"]:
