@@ -124,7 +124,23 @@ _EPS = 2.220446049250313e-16
 
 
 @kernel
-def _qr_active(mats, vecs, ints, q, nr):  # noqa: C901 (a dense numerical kernel)
+def _apply_reflector(mats, k, nr, tau, target, j_start, j_end):
+    """mats[target][:nr, j_start:j_end] <- (I - tau v v^T) (same), v_k = 1, v_i = MAT_F[i, k] (i > k).
+
+    Column k of MAT_F must lie outside the columns updated (j_start > k when target is MAT_F).
+    """
+    for j in range(j_start, j_end):
+        s = mats[target, k, j]
+        for i in range(k + 1, nr):
+            s += mats[MAT_F, i, k] * mats[target, i, j]
+        s *= tau
+        mats[target, k, j] -= s
+        for i in range(k + 1, nr):
+            mats[target, i, j] -= s * mats[MAT_F, i, k]
+
+
+@kernel
+def _qr_active(mats, vecs, ints, q, nr):
     """Householder QR of A_W^T (columns: reduced normals of the working set act[:q]) into MAT_F, MAT_QA.
 
     R is left on and above the diagonal of MAT_F[:q, :q]; Q_A = H_0 ... H_{q-1} (nr x nr) in
@@ -149,29 +165,14 @@ def _qr_active(mats, vecs, ints, q, nr):  # noqa: C901 (a dense numerical kernel
         tau = -v0 / alpha
         vecs[VEC_TAU, k] = tau
         mats[MAT_F, k, k] = alpha
-        for j in range(k + 1, q):
-            s = mats[MAT_F, k, j]
-            for i in range(k + 1, nr):
-                s += mats[MAT_F, i, k] * mats[MAT_F, i, j]
-            s *= tau
-            mats[MAT_F, k, j] -= s
-            for i in range(k + 1, nr):
-                mats[MAT_F, i, j] -= s * mats[MAT_F, i, k]
+        _apply_reflector(mats, k, nr, tau, MAT_F, k + 1, q)
     for i in range(nr):
         for j in range(nr):
             mats[MAT_QA, i, j] = 1.0 if i == j else 0.0
     for k in range(q - 1, -1, -1):
         tau = vecs[VEC_TAU, k]
-        if tau == 0.0:
-            continue
-        for j in range(k, nr):
-            s = mats[MAT_QA, k, j]
-            for i in range(k + 1, nr):
-                s += mats[MAT_F, i, k] * mats[MAT_QA, i, j]
-            s *= tau
-            mats[MAT_QA, k, j] -= s
-            for i in range(k + 1, nr):
-                mats[MAT_QA, i, j] -= s * mats[MAT_F, i, k]
+        if tau != 0.0:
+            _apply_reflector(mats, k, nr, tau, MAT_QA, k, nr)
 
 
 @kernel
