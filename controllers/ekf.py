@@ -792,12 +792,13 @@ class MomentumEKF:
         if u is None:
             u = self._zero_u
         else:
-            u = np.asarray(u, dtype=np.float64)
+            if type(u) is not np.ndarray or u.dtype != np.float64:
+                u = np.asarray(u, dtype=np.float64)
             if u.shape != (NU,):
                 raise DimensionError(f"u must have shape (4,) [N/s^2], got shape {u.shape}")
-        f_meas = np.asarray(meas.f, dtype=np.float64)
+        # the measurement's arrays are float64 (Measurement); others would compile their own variant
         status, ang_mom, theta = _ekf_step(
-            self._ws, self.model.packed, meas.q, meas.v, f_meas, u, meas.t, self.terms.buffer
+            self._ws, self.model.packed, meas.q, meas.v, meas.f, u, meas.t, self.terms.buffer
         )
         if status != STATUS_OK:
             self._raise_failed_step(status, meas, u)

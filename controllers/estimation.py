@@ -95,12 +95,6 @@ class KinematicEstimator:
         """Kinematics at (q, v); forces as measured (``u``, the EKF's input, is not used)."""
         est = self._estimate
         est.ang_mom, est.theta = _kinematic_estimate(
-            self.model.packed,
-            meas.q,
-            meas.v,
-            np.asarray(meas.f, dtype=np.float64),
-            np.asarray(meas.df, dtype=np.float64),
-            self.terms.buffer,
-            self._vector,
+            self.model.packed, meas.q, meas.v, meas.f, meas.df, self.terms.buffer, self._vector
         )
         return est

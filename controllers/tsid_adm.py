@@ -109,7 +109,7 @@ class TsidAdm:
         self._tau = self._state[ck.TAS_TAU : ck.TAS_TAU + 4]
         self._compiled = self._forces.qp.compiled
         self._fd_ws = self._forces.qp.workspace
-        self._ws = self._qp.workspace
+        self._qp_ws = self._qp.workspace
 
     @property
     def com_ref(self) -> np.ndarray:
@@ -137,7 +137,12 @@ class TsidAdm:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
         if self._compiled:
-            self._step(ck.STAGE_ALL, est, meas)
+            failed = ck.tsid_adm_step(
+                ck.STAGE_ALL, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._fd_ws,
+                *self._qp_ws,
+            )  # fmt: skip
+            if failed:
+                self._raise_failed(failed)
         else:  # the "osqp" backend solves the force QP in Python
             self._step(ck.STAGE_LOAD, est, meas)
             self._forces.qp.solve_in_place()
@@ -146,7 +151,10 @@ class TsidAdm:
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
         failed = ck.tsid_adm_step(
-            stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._fd_ws, *self._ws
+            stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._fd_ws, *self._qp_ws
         )
         if failed:
-            (self._forces.qp, self._qp)[failed - 1].check()
+            self._raise_failed(failed)
+
+    def _raise_failed(self, failed: int) -> None:
+        (self._forces.qp, self._qp)[failed - 1].check()

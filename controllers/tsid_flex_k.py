@@ -178,7 +178,7 @@ class TsidFlexK:
         self._tau = self._state[ck.FKS_TAU : ck.FKS_TAU + 4]
         self._force_acc = self._state[ck.FKS_FORCE_ACC : ck.FKS_FORCE_ACC + 4]
         self._compiled = self._qp.compiled
-        self._mats, self._vecs, self._ints = self._qp.workspace
+        self._qp_ws = self._qp.workspace
 
     @property
     def com_ref(self) -> np.ndarray:
@@ -201,7 +201,10 @@ class TsidFlexK:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas, self._force_acc)  # u = f''_d of the previous step
         if self._compiled:
-            self._step(ck.STAGE_ALL, est, meas)
+            if ck.flex_k_step(
+                ck.STAGE_ALL, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._qp_ws
+            ):
+                self._qp.check()
         else:  # the "osqp" backend solves in Python
             self._step(ck.STAGE_LOAD, est, meas)
             self._qp.solve_in_place()
@@ -209,6 +212,5 @@ class TsidFlexK:
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
-        mats, vecs, ints = self._mats, self._vecs, self._ints
-        if ck.flex_k_step(stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, mats, vecs, ints):
+        if ck.flex_k_step(stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._qp_ws):
             self._qp.check()

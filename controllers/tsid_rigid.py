@@ -94,7 +94,7 @@ class TsidRigid:
         self._state = p[ck.TR_SIZE :]
         self._tau = self._state[ck.TRS_TAU : ck.TRS_TAU + 4]
         self._compiled = self._qp.compiled
-        self._mats, self._vecs, self._ints = self._qp.workspace
+        self._qp_ws = self._qp.workspace
 
     @property
     def com_ref(self) -> np.ndarray:
@@ -116,7 +116,10 @@ class TsidRigid:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
         if self._compiled:
-            self._step(ck.STAGE_ALL, est, meas)
+            if ck.tsid_rigid_step(
+                ck.STAGE_ALL, est.terms.buffer, est.vector, meas.q, meas.v, self._params, *self._qp_ws
+            ):
+                self._qp.check()
         else:  # the "osqp" backend solves in Python
             self._step(ck.STAGE_LOAD, est, meas)
             self._qp.solve_in_place()
@@ -124,7 +127,5 @@ class TsidRigid:
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
-        if ck.tsid_rigid_step(
-            stage, est.terms.buffer, est.vector, meas.q, meas.v, self._params, self._mats, self._vecs, self._ints
-        ):
+        if ck.tsid_rigid_step(stage, est.terms.buffer, est.vector, meas.q, meas.v, self._params, *self._qp_ws):
             self._qp.check()
