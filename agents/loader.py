@@ -176,3 +176,20 @@ def load_agent(path: str | Path) -> LearnedPolicy:
         with stats_path.open("rb") as f:
             normalizer = ObservationNormalizer.from_vecnormalize(pickle.load(f))
     return LearnedPolicy(model, normalizer, env_id=card["env_id"], env_kwargs=card.get("env_kwargs"), card=card)
+
+
+#: Where the repository ships its trained agents: ``trained/<algorithm>/seed-<seed>/``.
+SHIPPED_DIR = Path(__file__).parent / "trained"
+
+
+def shipped_agents(root: str | Path = SHIPPED_DIR) -> list[tuple[str, int, Path]]:
+    """(algorithm, training seed, run directory) of every run under ``root`` with a model and a card.
+
+    Sorted by algorithm, then seed, so that every caller lists the same agents in the same order.
+    """
+    out = []
+    for run in Path(root).glob("*/seed-*"):
+        seed = run.name.removeprefix("seed-")
+        if seed.isdigit() and (run / MODEL_FILE).is_file() and (run / CARD_FILE).is_file():
+            out.append((run.parent.name, int(seed), run))
+    return sorted(out)

@@ -23,8 +23,11 @@ The base gain set follows the ground (``BASE_GAIN_SCHEDULE``, on the nominal sti
 episode): TSID-Adm set 2 (w_u = 1e-8) on soft ground (alpha < 0.03), set 4 (1e-10) on medium
 ground (alpha < 0.3) and set 5 (1e-11) on stiffer ground: in the reproduction of the paper's
 grid these are the sets stable on both the noiseless and the noisy version of their ground
-(where one exists) with the lowest state cost. Gain sets for a stiffness the gain file lacks are
-designed once per process and cached (``controllers.registry``), not at each reset.
+(where one exists) with the lowest state cost. The base estimates its state as in the study:
+through the momentum EKF in an episode with sensor noise, from the exact state otherwise
+(``estimator="by-noise"``, the default; "kinematic" or "ekf" fix one for every episode).
+Gain sets for a stiffness the gain file lacks are designed once per process and cached
+(``controllers.registry``), not at each reset.
 
 ``info["base_controller"]`` at reset records the base configuration (JSON-serialisable) and each
 step's ``info["base_action"]`` the base action of its last millisecond. If the base controller
@@ -49,7 +52,10 @@ from viscobal_env.validation import integer, is_real, mapping
 
 #: TSID-Adm's gain set by ground: (alpha upper bound, gain index), see the module docstring.
 BASE_GAIN_SCHEDULE = ((0.03, 2), (0.3, 4), (100.0, 5))
-DEFAULT_BASE = {"controller": "tsid-adm", "gain_index": BASE_GAIN_SCHEDULE, "estimator": "kinematic", "alpha": None}
+DEFAULT_BASE = {"controller": "tsid-adm", "gain_index": BASE_GAIN_SCHEDULE, "estimator": "by-noise", "alpha": None}
+#: Base estimator choices: ControllerPolicy's, or "by-noise" (the study's: the momentum EKF in a
+#: noisy episode, the exact state otherwise; ``eval.grid.estimator_for``).
+BASE_ESTIMATORS = ("by-noise", "kinematic", "ekf")
 #: Env options the residual env sets itself (the base controller needs raw torques every 1 ms).
 OWNED_ENV_OPTIONS = ("action_mode", "action_scale", "target_range", "action_smoothing", "policy_period")
 
@@ -60,7 +66,8 @@ class ResidualControllerWrapper(gym.Wrapper):
     Args:
         env: a ``VisoElasticBalance-v0`` env with raw torque actions and a 1 ms policy period.
         base_controller: {"controller", "gain_index", "estimator", "alpha"} for
-            ``ControllerPolicy``; missing keys take ``DEFAULT_BASE``.
+            ``ControllerPolicy`` (estimator also "by-noise", see the module docstring); missing
+            keys take ``DEFAULT_BASE``.
         residual_scale: the residual's share of the torque limits, in (0, 1].
         policy_period: control steps of 1 ms per residual action, in [1, 1000].
         smoothing_hz: cut-off of the residual's 1 kHz low-pass [Hz], or None for none.
@@ -80,10 +87,17 @@ class ResidualControllerWrapper(gym.Wrapper):
             raise ConfigError(
                 f"residual_scale must be a finite number in (0, 1] (share of the torque limits), got {residual_scale!r}"
             )
-        self.base = ControllerPolicy(
-            config["controller"], config["gain_index"], estimator=config["estimator"], alpha=config["alpha"]
-        )
-        self.base_config = self.base.config()
+        estimator = config["estimator"]
+        if estimator not in BASE_ESTIMATORS:
+            raise ConfigError(f"base_controller estimator must be one of {list(BASE_ESTIMATORS)}, got {estimator!r}")
+        estimators = ("kinematic", "ekf") if estimator == "by-noise" else (estimator,)
+        self._bases = {
+            name: ControllerPolicy(config["controller"], config["gain_index"], estimator=name, alpha=config["alpha"])
+            for name in estimators
+        }
+        self.estimator = estimator
+        self.base = self._bases[estimators[0]]
+        self.base_config = {**self.base.config(), "estimator": estimator}
         self.residual_scale = float(residual_scale)
         self.policy_period = integer("policy_period (control steps per residual action)", policy_period, 1, 1000)
         self._smoother = ActionMap(
@@ -98,12 +112,14 @@ class ResidualControllerWrapper(gym.Wrapper):
     def reset(self, **kwargs):
         """Reset the env, the residual filter and the base controller (and its EKF)."""
         obs, info = self.env.reset(**kwargs)
+        if self.estimator == "by-noise":
+            self.base = self._bases["ekf" if self.env.unwrapped.factors.noise else "kinematic"]
         self._obs = obs
         self._first = True
         self._smoother.reset(np.zeros(4), np.zeros(4), np.zeros(4))
         info = {
             **info,
-            "base_controller": dict(self.base_config),
+            "base_controller": {**self.base_config, "episode_estimator": self.base.estimator},
             "residual_scale": self.residual_scale,
             "policy_period": self.policy_period,
             "smoothing_hz": self.smoothing_hz,

@@ -9,7 +9,9 @@ N robots is one compiled call (``viscobal_env.vector_env``). The adapter gives S
   ``infos[i]["TimeLimit.truncated"]`` = truncated and not terminated, ``dones`` = terminated or
   truncated, and ``reset_infos[i]`` the new episode's reset info (as ``DummyVecEnv``);
 - ``infos[i]`` is the single env's info of robot i (the keys of ``info_keys`` only, if given:
-  fewer keys, less per-step work);
+  fewer keys, less per-step work); with ``step_info="ends"`` it is empty except at an episode
+  end (the final info), which is all SB3's algorithms, ``VecMonitor`` and ``VecNormalize`` read
+  (``viscobal train`` uses it: ~half the cost of a step);
 - ``seed(s)`` / ``set_options(...)`` apply at the next ``reset`` only (SB3 2.x ``_seeds`` and
   ``_options``), robot i seeded with s + i, so that robot i is the single env reset with seed s + i;
 - rewards as float32, as ``DummyVecEnv``.
@@ -77,6 +79,7 @@ class SB3VecEnv(VecEnv):
         max_episode_steps: the time limit in env steps, as ``gym.make``'s ``TimeLimit`` (the
             registered 6000), or None.
         info_keys: the single-env info keys to put in ``infos[i]`` (default all).
+        step_info: "all" (default) or "ends": the vector env's ``step_info`` (module docstring).
         **env_kwargs: the single env's arguments (stiffness_range, noise_probability, ...).
     """
 
@@ -87,12 +90,13 @@ class SB3VecEnv(VecEnv):
         venv: VisoElasticBalanceVectorEnv | None = None,
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
         info_keys: Sequence[str] | None = None,
+        step_info: str = "all",
         **env_kwargs,
     ) -> None:
         if venv is None:
             venv = VisoElasticBalanceVectorEnv(
                 1 if num_envs is None else num_envs, autoreset_mode=AutoresetMode.SAME_STEP,
-                max_episode_steps=max_episode_steps, **env_kwargs,
+                max_episode_steps=max_episode_steps, step_info=step_info, **env_kwargs,
             )  # fmt: skip
         elif env_kwargs:
             raise TypeError(f"pass either venv or env arguments, not both (got {sorted(env_kwargs)})")

@@ -191,8 +191,9 @@ def test_residual_env_adds_the_scaled_residual_and_records_its_base():
     assert info["base_controller"] == {
         "controller": "tsid-adm",
         "gain_index": [[0.03, 2], [0.3, 4], [100.0, 5]],
-        "estimator": "kinematic",
+        "estimator": "by-noise",
         "alpha": None,
+        "episode_estimator": "kinematic",  # soft ground is noiseless: the exact state
     }
     _, _, _, _, step_info = env.step(np.ones(4, dtype=np.float32))
     base = step_info["base_action"]
@@ -464,3 +465,48 @@ def test_the_residual_base_gain_set_follows_the_ground_and_is_designed_once(monk
         env.step(np.zeros(4))  # the base controller is built at the first step of an episode
     # designed at the first episode only (it took 0.35 s at every reset)
     assert len(calls) == 1 and calls[0] == [pytest.approx(0.0421, rel=1e-6)]
+
+
+def test_paper_noisy_conditions_and_coulomb_are_drawn_per_episode():
+    env = VisoElasticBalanceEnv(noise_probability=0.5, filter_with_noise=True, coulomb_probability=0.5)
+    drawn = set()
+    for seed in range(64):
+        env.reset(seed=seed)
+        f = env.factors
+        assert f.torque_filter == f.noise  # every noisy episode has the paper's 30 Hz torque filter
+        drawn.add((f.noise, f.coulomb))
+    assert drawn == {(n, c) for n in (False, True) for c in ("off", "published")}
+    # the new draws come last and only when asked for: the other factors' draws are unchanged
+    plain = VisoElasticBalanceEnv(noise_probability=0.5)
+    for seed in range(8):
+        plain.reset(seed=seed)
+        env.reset(seed=seed)
+        assert (plain.factors.noise, plain.factors.stiffness) == (env.factors.noise, env.factors.stiffness)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(coulomb_probability=1.5), "coulomb_probability must be"),
+        (dict(coulomb_probability=0.5, coulomb="published"), "coulomb must then be 'off'"),
+        (dict(filter_with_noise=1), "filter_with_noise must be True or False"),
+        (dict(scenario="soft", coulomb_probability=0.2), "do not also pass ['coulomb_probability']"),
+    ],
+)
+def test_noisy_condition_arguments_are_checked(kwargs, message):
+    with pytest.raises(ValueError) as err:
+        VisoElasticBalanceEnv(**kwargs)
+    assert message in str(err.value)
+
+
+def test_the_residual_base_estimates_through_the_ekf_in_noisy_episodes_only():
+    env = gym.make("VisoElasticBalanceResidual-v0", noise_probability=0.5, episode_duration=0.05)
+    seen = {}
+    for seed in range(8):
+        _, info = env.reset(seed=seed)
+        seen[env.unwrapped.inner.env.factors.noise] = info["base_controller"]["episode_estimator"]
+        env.step(np.zeros(4))
+    assert seen == {False: "kinematic", True: "ekf"}
+    assert info["base_controller"]["estimator"] == "by-noise"
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        gym.make("VisoElasticBalanceResidual-v0", base_controller={"estimator": "oracle"})

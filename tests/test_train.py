@@ -69,7 +69,7 @@ def test_run_dir_holds_model_statistics_card_and_eval_log(ppo_run):
         assert 0.0 <= row["fall_rate"] <= 1.0 and 0 < row["mean_episode_length"] <= EPISODE_STEPS
         assert [e["seed"] for e in row["episodes"]] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]  # fixed episodes
         assert row["fall_rate"] == np.mean([e["terminated"] for e in row["episodes"]])
-    with (ppo_run / "logs/from-0/0.monitor.csv").open() as f:
+    with (ppo_run / "logs/from-0/monitor.csv").open() as f:  # the batched env's VecMonitor: one file
         header = next(csv.reader([line for line in f if not line.startswith("#")]))
     assert header[-2:] == ["episode_state_cost", "episode_snap_cost"]
 
@@ -128,7 +128,7 @@ def test_same_seed_same_run_other_seed_other_run(ppo_run, tmp_path):
     same, other = tmp_path / "ppo" / "seed-0", tmp_path / "ppo" / "seed-1"
 
     def monitor(run_dir):  # episode return and length of every training episode (not its wall time)
-        lines = (run_dir / "logs/from-0/1.monitor.csv").read_text().splitlines()[2:]
+        lines = (run_dir / "logs/from-0/monitor.csv").read_text().splitlines()[2:]
         return [line.split(",")[:2] for line in lines]
 
     assert monitor(same) == monitor(ppo_run) != monitor(other)
@@ -138,6 +138,20 @@ def test_same_seed_same_run_other_seed_other_run(ppo_run, tmp_path):
     first = load_agent(ppo_run).predict(obs)[0]
     np.testing.assert_array_equal(load_agent(same).predict(obs)[0], first)
     assert not np.array_equal(load_agent(other).predict(obs)[0], first)
+
+
+def test_batched_env_trains_as_a_dummy_vec_env_of_single_envs(ppo_run, tmp_path):
+    """The default vectorisation (the batched env) is a speed-up, not another experiment."""
+    assert json.loads((ppo_run / "card.json").read_text())["vec_env"] == "batched"
+    args = [*TINY_PPO, "--eval-freq", "1024", "--eval-episodes", "2", "--vec-env", "dummy"]
+    assert _train(tmp_path, *args) == 0
+    dummy = tmp_path / "ppo" / "seed-0"
+    assert json.loads((dummy / "card.json").read_text())["vec_env"] == "dummy"
+    strip = [{k: v for k, v in row.items() if k != "wall_time_s"} for row in _eval_rows(ppo_run)]
+    assert [{k: v for k, v in row.items() if k != "wall_time_s"} for row in _eval_rows(dummy)] == strip
+    batched_params = load_agent(ppo_run).model.policy.state_dict()
+    for name, value in load_agent(dummy).model.policy.state_dict().items():
+        torch.testing.assert_close(value, batched_params[name], rtol=0, atol=0)  # same process, same ops
 
 
 def test_residual_ppo_smoke(tmp_path):
@@ -209,13 +223,14 @@ def test_hyperparameter_files_key_both_spellings_and_resolve_like_the_zoo():
             assert read_entry(path, env_id) == read_entry(path, env_id.replace("Viso", "Visco"))
     residual = load_hyperparams(ALGORITHMS["residual-ppo"])
     assert residual.model_kwargs["policy_kwargs"] == {
-        "log_std_init": -2,
+        "log_std_init": -3,
         "net_arch": {"pi": [256, 256], "vf": [256, 256]},
     }
-    assert residual.model_kwargs["learning_rate"](0.5) == pytest.approx(0.5e-5)  # lin_1e-5 at half-way
+    assert residual.model_kwargs["learning_rate"](0.5) == pytest.approx(1.5e-6)  # lin_3e-6 at half-way
     assert residual.model_kwargs["gamma"] == 0.99 and "use_sde" not in residual.model_kwargs
     soft = load_hyperparams(ALGORITHMS["sac"])
-    assert soft.normalize == {"norm_obs": True, "norm_reward": False, "gamma": 0.999} and soft.n_envs == 1
+    assert soft.normalize == {"norm_obs": True, "norm_reward": False, "gamma": 0.99} and soft.n_envs == 1
+    assert soft.env_kwargs["action_mode"] == "joint_targets" and soft.env_kwargs["policy_period"] == 10
     assert soft.monitor_kwargs == {"info_keywords": ("episode_state_cost", "episode_snap_cost")}
 
 

@@ -140,6 +140,39 @@ def test_same_step_autoreset_reports_the_final_observation_and_info():
     assert ends >= 3
 
 
+@pytest.mark.parametrize("mode", ["SameStep", "NextStep"])
+def test_step_info_ends_drops_only_the_infos_of_episodes_that_go_on(mode):
+    actions = _actions(400, 3, seed=9)
+    full = VisoElasticBalanceVectorEnv(3, autoreset_mode=mode, **RANDOMISED)
+    lean = VisoElasticBalanceVectorEnv(3, autoreset_mode=mode, step_info="ends", **RANDOMISED)
+    full.reset(seed=3)
+    lean.reset(seed=3)
+    ends = 0
+    for t, acts in enumerate(actions):
+        a, b = full.step(acts), lean.step(acts)
+        for x, y in zip(a[:4], b[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        infos, lean_infos = a[4], b[4]
+        ended = a[2] | a[3]
+        reported = ended if mode == "NextStep" else np.zeros(3, bool)  # the ending step's own info
+        reported |= infos.get("_factors", np.zeros(3, bool))  # and the resets
+        for i in range(3):
+            if reported[i]:
+                assert lean_infos["_time"][i] and lean_infos["time"][i] == infos["time"][i], (t, i)
+            else:
+                assert not lean_infos.get("_time", np.zeros(3, bool))[i], (t, i)
+        if mode == "SameStep" and ended.any():
+            ends += 1
+            for i in np.flatnonzero(ended):
+                np.testing.assert_array_equal(lean_infos["final_obs"][i], infos["final_obs"][i])
+                for key in ("episode_state_cost", "episode_snap_cost", "termination_reason"):
+                    assert lean_infos["final_info"][key][i] == infos["final_info"][key][i]
+        ends += int(mode == "NextStep" and ended.any())
+    assert ends >= 3
+    with pytest.raises(ValueError, match="step_info must be one of"):
+        VisoElasticBalanceVectorEnv(2, step_info="some")
+
+
 def test_seeding_an_int_seeds_robot_i_with_seed_plus_i_and_is_deterministic():
     a = VisoElasticBalanceVectorEnv(3, **RANDOMISED)
     b = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point", **RANDOMISED)

@@ -10,7 +10,8 @@ A run is (algorithm, seed) in ``<out>/<algo>/seed-<seed>/``::
                                SAC the newest model_replay_buffer_<N>_steps.pkl
     logs/from-<N>/             SB3's progress.csv and the training envs' monitor files
                                (episode return, length, state and snap cost) of the segment
-                               that started at step N
+                               that started at step N: monitor.csv for the batched env, one
+                               <i>.monitor.csv per env otherwise
     tb/                        TensorBoard events, when tensorboard is installed
 
 Seeding, all from the run seed s: SB3's ``set_random_seed(s)`` (Python, NumPy, torch) before
@@ -23,10 +24,13 @@ settings and seed on the same machine and versions give a bit-identical run (``t
 one thread); a resumed run is not bit-identical to an uninterrupted one (a PPO rollout cut by
 the checkpoint restarts, the generators restart).
 
-Vectorisation: ``DummyVecEnv`` by default. Measured on this project's 2-core machines with the
-shipped PPO settings (n_envs 8): rollout collection took ~240 us per env step with DummyVecEnv
-and ~420 us with SubprocVecEnv, whose pipe round trip per step costs more than the ~35 us env
-step it would parallelise; ``vec_env="subproc"`` remains for expensive env settings.
+Vectorisation (``vec_env``): "auto" (default) trains ``VisoElasticBalance-v0`` on the batched
+env (``agents.sb3_vec_env.SB3VecEnv`` in a ``VecMonitor``: one compiled call steps every robot,
+robot i the single env reset with seed base + i, as ``DummyVecEnv``'s env i) and every other
+env id, or an entry with an ``env_wrapper``, on a ``DummyVecEnv``. Measured on this project's
+2-core machines with the shipped PPO settings (n_envs 8), rollout collection per env step:
+~76 us batched, ~110 us DummyVecEnv, ~420 us SubprocVecEnv (whose pipe round trip per step costs
+more than the env step it would parallelise); "batched", "dummy" and "subproc" force one.
 """
 
 from __future__ import annotations
@@ -47,7 +51,9 @@ from viscobal_env.errors import ConfigError
 CARD = "card.json"
 CHECKPOINTS = "checkpoints"
 EVAL_LOG = "eval.jsonl"
-VEC_ENVS = ("dummy", "subproc")
+VEC_ENVS = ("auto", "batched", "dummy", "subproc")
+#: Env ids the batched env serves (``SB3VecEnv``): the base env under both spellings.
+BATCHED_ENV_IDS = ("VisoElasticBalance-v0", "ViscoElasticBalance-v0")
 #: Largest run seed: s * 2**32 + k * 2**16 + i must stay below the evaluation seeds (2**62).
 MAX_SEED = 2**30 - 1
 #: Most training envs and resumed segments a run may have (each indexes 16 bits of the env seed).
@@ -77,7 +83,7 @@ class RunConfig:
         params: entry keys overridden (``--params``).
         eval_freq, eval_episodes: evaluation every eval_freq total steps (0: start and end only).
         checkpoint_freq: checkpoint every so many total steps (0: only at the end).
-        vec_env: "dummy" or "subproc".
+        vec_env: "auto", "batched", "dummy" or "subproc" (module docstring).
         torch_threads: ``torch.set_num_threads`` of the run.
         progress_bar: SB3's progress bar (tqdm + rich).
         resume: continue from the newest checkpoint of the run directory.
@@ -94,7 +100,7 @@ class RunConfig:
     eval_freq: int = 100_000
     eval_episodes: int = 5
     checkpoint_freq: int = 500_000
-    vec_env: str = "dummy"
+    vec_env: str = "auto"
     torch_threads: int = 1
     progress_bar: bool = False
     resume: bool = False
@@ -240,12 +246,40 @@ def make_env(env_id: str, **env_kwargs):
         raise ConfigError(f"--env-kwargs: {env_id} does not take these arguments: {exc}") from None
 
 
+def vec_env_kind(plan: Plan) -> str:
+    """What ``plan.config.vec_env`` means for this env id and entry: "batched", "dummy" or "subproc"."""
+    kind = plan.config.vec_env
+    batchable = plan.env_id in BATCHED_ENV_IDS and plan.hyperparams.env_wrapper is None
+    if kind == "auto":
+        return "batched" if batchable else "dummy"
+    if kind == "batched" and not batchable:
+        raise ConfigError(
+            f"vec_env='batched' serves {list(BATCHED_ENV_IDS)} without an env_wrapper; {plan.env_id} "
+            f"(env_wrapper {plan.hyperparams.env_wrapper!r}) needs 'dummy' or 'subproc'"
+        )
+    return kind
+
+
 def _vec_env(plan: Plan, monitor_dir: Path):
     """The training VecEnv (Monitor on each env, the entry's wrapper), not yet normalised."""
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     hp = plan.hyperparams
+    kind = vec_env_kind(plan)
+    if kind == "batched":
+        from agents.sb3_vec_env import SB3VecEnv
+        from viscobal_env import MAX_EPISODE_STEPS
+
+        env_kwargs = dict(plan.env_kwargs)
+        limit = env_kwargs.pop("max_episode_steps", MAX_EPISODE_STEPS)
+        info_keywords = tuple(hp.monitor_kwargs.get("info_keywords", ()))
+        try:
+            venv = SB3VecEnv(plan.n_envs, max_episode_steps=limit, step_info="ends", **env_kwargs)
+        except TypeError as exc:
+            raise ConfigError(f"--env-kwargs: {plan.env_id} does not take these arguments: {exc}") from None
+        venv.seed(env_seed_base(plan.config.seed, plan.segment))
+        return VecMonitor(venv, filename=str(monitor_dir / "monitor.csv"), info_keywords=info_keywords)
     return make_vec_env(
         functools.partial(make_env, plan.env_id),
         n_envs=plan.n_envs,
@@ -254,7 +288,7 @@ def _vec_env(plan: Plan, monitor_dir: Path):
         monitor_dir=str(monitor_dir),
         monitor_kwargs=hp.monitor_kwargs,
         wrapper_class=hp.env_wrapper,
-        vec_env_cls=SubprocVecEnv if plan.config.vec_env == "subproc" else DummyVecEnv,
+        vec_env_cls=SubprocVecEnv if kind == "subproc" else DummyVecEnv,
     )
 
 
@@ -338,7 +372,7 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
         "status": status,
         "segments": segments,
         "eval": {"freq": plan.config.eval_freq, "episodes": plan.config.eval_episodes, "log": EVAL_LOG},
-        "vec_env": plan.config.vec_env,
+        "vec_env": vec_env_kind(plan),
         "torch_threads": plan.config.torch_threads,
         "tensorboard": tensorboard_available(),
         "versions": versions(),

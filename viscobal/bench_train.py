@@ -1,13 +1,16 @@
 """The ``train`` benchmark suite: SB3 PPO's cost per env step, on our env and on Hopper-v5.
 
 Every line uses the shipped PPO settings of ``VisoElasticBalance-v0`` (``train/hyperparams/
-ppo.yml``: VecNormalize, 1024 steps per env per rollout, 10 epochs of 256-sample minibatches,
-gSDE, 256x256 ReLU MLPs) with n_envs = 8 in a ``DummyVecEnv``, torch on one thread, so the
-Hopper-v5 lines differ from ours only by the env. ``*_rollout_step_n8`` times
-``model.collect_rollouts`` over one rollout (8 x 1024 env steps, policy forward included,
+ppo.yml``: VecNormalize, 256 steps per env per rollout, 10 epochs of 256-sample minibatches,
+256x256 MLPs, torch on one thread) with n_envs = 8 on the env's default settings (one 1 ms
+control step per env step), so the Hopper-v5 lines differ from ours only by the env and its
+vectorisation: ours run on the batched env as ``viscobal train`` does (``SB3VecEnv`` with
+``step_info="ends"`` in a ``VecMonitor``), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
+times ``model.collect_rollouts`` over one rollout (8 x 256 env steps, policy forward included,
 no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one rollout (collection plus
-the PPO update). Each run is one rollout, divided by its 8192 env steps; the model is warmed
-up by one ``learn`` first.
+the PPO update). Each run is one rollout, divided by its env steps; the model is warmed up by
+one ``learn`` first. ``ppo_policy_overhead_step_n8`` is the floor both share: the same
+rollout collection on an env that costs nothing (a fixed observation, never done).
 """
 
 from __future__ import annotations
@@ -20,12 +23,67 @@ from viscobal_env.errors import ConfigError
 N_ENVS = 8
 
 
-def _make_viscobal():
-    import gymnasium as gym
+def _viscobal_vec_env():
+    """8 robots of ``VisoElasticBalance-v0`` on the batched env, seeded 0..7, as ``viscobal train``."""
+    from stable_baselines3.common.vec_env import VecMonitor
 
-    import viscobal_env  # noqa: F401  (registers the ids)
+    from agents.sb3_vec_env import SB3VecEnv
 
-    return gym.make("VisoElasticBalance-v0")
+    venv = SB3VecEnv(N_ENVS, step_info="ends")
+    venv.seed(0)
+    return VecMonitor(venv)
+
+
+def _null_vec_env():
+    """8 envs of a free env with our spaces: what SB3 itself costs per env step."""
+    import numpy as np
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from agents.sb3_vec_env import SB3VecEnv
+
+    spaces = SB3VecEnv(1)
+
+    class NullVecEnv(VecEnv):
+        def __init__(self):
+            super().__init__(N_ENVS, spaces.observation_space, spaces.action_space)
+            self._obs = np.zeros((N_ENVS, *spaces.observation_space.shape), dtype=np.float32)
+            self._rewards = np.zeros(N_ENVS, dtype=np.float32)
+            self._dones = np.zeros(N_ENVS, dtype=bool)
+
+        def reset(self):
+            return self._obs.copy()
+
+        def step_async(self, actions):
+            pass
+
+        def step_wait(self):
+            return self._obs.copy(), self._rewards.copy(), self._dones.copy(), [{} for _ in range(N_ENVS)]
+
+        def close(self):
+            pass
+
+        def get_attr(self, attr_name, indices=None):
+            return [None] * N_ENVS
+
+        def set_attr(self, attr_name, value, indices=None):
+            pass
+
+        def env_method(self, method_name, *args, indices=None, **kwargs):
+            return [None] * N_ENVS
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * N_ENVS
+
+    spaces.close()
+    return NullVecEnv()
+
+
+def _hopper_vec_env():
+    """8 Monitor-ed Hopper-v5 envs in a DummyVecEnv, seeded 0..7."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    return make_vec_env(_make_hopper, n_envs=N_ENVS, seed=0, vec_env_cls=DummyVecEnv)
 
 
 def _make_hopper():
@@ -37,18 +95,17 @@ def _make_hopper():
         raise ConfigError(f'the hopper_ppo lines need MuJoCo: pip install -e ".[bench]" ({exc})') from exc
 
 
-def _ppo(make_env: Callable):
-    """PPO with the shipped settings on 8 envs of ``make_env``, warmed up by one learn()."""
+def _ppo(make_vec_env: Callable):
+    """PPO with the shipped settings on the 8 envs of ``make_vec_env()``, warmed up by one learn()."""
     import torch
     from stable_baselines3 import PPO
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import VecNormalize
 
     from train.hyperparameters import ALGORITHMS, load_hyperparams
 
     torch.set_num_threads(1)
     hp = load_hyperparams(ALGORITHMS["ppo"])
-    venv = make_vec_env(make_env, n_envs=N_ENVS, seed=0, vec_env_cls=DummyVecEnv)
+    venv = make_vec_env()
     if hp.normalize is not None:
         venv = VecNormalize(venv, **hp.normalize)
     model = PPO(env=venv, seed=0, device="cpu", verbose=0, **hp.model_kwargs)
@@ -56,10 +113,10 @@ def _ppo(make_env: Callable):
     return model
 
 
-def _rollout_times(make_env: Callable, runs: int) -> list[float]:
+def _rollout_times(make_vec_env: Callable, runs: int) -> list[float]:
     from stable_baselines3.common.callbacks import CallbackList
 
-    model = _ppo(make_env)
+    model = _ppo(make_vec_env)
     callback = CallbackList([])
     callback.init_callback(model)
     steps = model.n_steps * N_ENVS
@@ -72,8 +129,8 @@ def _rollout_times(make_env: Callable, runs: int) -> list[float]:
     return out
 
 
-def _learn_times(make_env: Callable, runs: int) -> list[float]:
-    model = _ppo(make_env)
+def _learn_times(make_vec_env: Callable, runs: int) -> list[float]:
+    model = _ppo(make_vec_env)
     steps = model.n_steps * N_ENVS
     out = []
     for _ in range(max(3, runs // 20)):
@@ -86,25 +143,31 @@ def _learn_times(make_env: Callable, runs: int) -> list[float]:
 
 def bench_ppo_rollout_step_n8(runs: int) -> list[float]:
     """PPO rollout collection on ``VisoElasticBalance-v0``, per env step (shipped settings, 8 envs)."""
-    return _rollout_times(_make_viscobal, runs)
+    return _rollout_times(_viscobal_vec_env, runs)
 
 
 def bench_ppo_learn_step_n8(runs: int) -> list[float]:
     """A whole PPO ``learn`` of one rollout on ``VisoElasticBalance-v0``, per env step."""
-    return _learn_times(_make_viscobal, runs)
+    return _learn_times(_viscobal_vec_env, runs)
 
 
 def bench_hopper_ppo_rollout_step_n8(runs: int) -> list[float]:
     """The same PPO rollout collection on Gymnasium's Hopper-v5, per env step (needs the bench extra)."""
-    return _rollout_times(_make_hopper, runs)
+    return _rollout_times(_hopper_vec_env, runs)
 
 
 def bench_hopper_ppo_learn_step_n8(runs: int) -> list[float]:
     """The same whole PPO ``learn`` on Hopper-v5, per env step (needs the bench extra)."""
-    return _learn_times(_make_hopper, runs)
+    return _learn_times(_hopper_vec_env, runs)
+
+
+def bench_ppo_policy_overhead_step_n8(runs: int) -> list[float]:
+    """The same PPO rollout collection on an env that costs nothing: SB3's own cost per env step."""
+    return _rollout_times(_null_vec_env, runs)
 
 
 TRAIN_SUITE: dict[str, Callable[[int], list[float]]] = {
+    "ppo_policy_overhead_step_n8": bench_ppo_policy_overhead_step_n8,
     "ppo_rollout_step_n8": bench_ppo_rollout_step_n8,
     "ppo_learn_step_n8": bench_ppo_learn_step_n8,
     "hopper_ppo_rollout_step_n8": bench_hopper_ppo_rollout_step_n8,

@@ -108,7 +108,9 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
     (zeta, uniform, (0.3, 0.3)), ``friction_range`` (mu, uniform, (0.3, 0.3)),
     ``noise_probability`` (chance of a noisy episode, 0), ``noise_scale_range`` (multiplier of
     the published sensor noise, (1, 1)), ``torque_filter`` (30 Hz torque low-pass, False),
-    ``coulomb`` ("off", "published", "intended"), ``init_com_speed_range`` (m/s, (0.109,
+    ``filter_with_noise`` (the filter on in every noisy episode, as in the paper's noisy
+    conditions, False), ``coulomb`` ("off", "published", "intended"), ``coulomb_probability``
+    (chance of the published joint Coulomb friction, 0; needs ``coulomb="off"``), ``init_com_speed_range`` (m/s, (0.109,
     0.109)), ``random_direction`` (random push sign, False), ``push_probability`` (0),
     ``push_time_range`` (s, (0.5, 3)), ``push_duration_range`` (s, (0.05, 0.2)),
     ``push_force_range`` (N, (50, 200), random sign), ``reward``, ``reward_weights`` (dict, each
@@ -120,7 +122,8 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
     condition of the paper -- its stiffness, noise, torque filter and Coulomb friction -- so
     that ``evaluate_policy``, vector envs and rl-zoo3, which reset without options, evaluate
     it; it cannot be combined with ``stiffness_range``, ``noise_probability``,
-    ``torque_filter`` or ``coulomb``). Every range is a (min, max) pair within the bounds of
+    ``torque_filter``, ``filter_with_noise``, ``coulomb`` or ``coulomb_probability``). Every
+    range is a (min, max) pair within the bounds of
     ``viscobal_env.randomization.FACTOR_BOUNDS``, the same bounds as the ``reset`` option of
     that factor; flags must be bools and numbers real (NumPy scalars included); anything else
     raises ``ValueError`` naming the argument, its range and unit, and the value given. The
@@ -158,7 +161,9 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
       dominated by snap, is ``reward="quadratic"``); action modes, smoothing and the policy
       period were added, their defaults reproducing the first release's dynamics. Then the
       batched vector env (same trajectories, bit for bit); the env became its one-robot case,
-      with the same trajectories as before, ``info["action_clipped"]`` a Python bool.
+      with the same trajectories as before, ``info["action_clipped"]`` a Python bool. Then
+      ``filter_with_noise`` and ``coulomb_probability``, for a training distribution that covers
+      the paper's noisy conditions (the draws of existing settings are unchanged).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}

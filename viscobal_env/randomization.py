@@ -15,8 +15,11 @@ damping ratio      uniform ``damping_ratio_range``  ``damping_ratio``
 friction mu        uniform ``friction_range``       ``friction``
 noise on/off       ``noise_probability``            ``noise`` (or ``scenario``)
 noise scale        uniform ``noise_scale_range``    ``noise_scale``
-torque filter      fixed ``torque_filter``          ``torque_filter`` (or ``scenario``)
-Coulomb friction   fixed ``coulomb``                ``coulomb`` (or ``scenario``)
+torque filter      fixed ``torque_filter``, or on  ``torque_filter`` (or ``scenario``)
+                   with noise if ``filter_with_noise``
+Coulomb friction   fixed ``coulomb``, or            ``coulomb`` (or ``scenario``)
+                   "published" with
+                   ``coulomb_probability``
 initial CoM speed  uniform ``init_com_speed_range`` ``init_com_speed``
 its direction      +1, or +-1 if random_direction   ``init_direction``
 push               ``push_probability``; time,      ``push`` (None or {time, duration,
@@ -102,7 +105,11 @@ class Randomization:
     noise_probability: float = 0.0
     noise_scale_range: tuple[float, float] = (1.0, 1.0)
     torque_filter: bool = False
+    #: a noisy episode also gets the 30 Hz torque filter, as the paper's noisy conditions
+    filter_with_noise: bool = False
     coulomb: str = "off"
+    #: chance of an episode with the published joint Coulomb friction (else ``coulomb``)
+    coulomb_probability: float = 0.0
     init_com_speed_range: tuple[float, float] = (STUDY_COM_SPEED, STUDY_COM_SPEED)
     random_direction: bool = False
     push_probability: float = 0.0
@@ -123,10 +130,17 @@ class Randomization:
             "push_force_range": _range("push_force", self.push_force_range),
             "noise_probability": validation.probability("noise_probability", self.noise_probability),
             "push_probability": validation.probability("push_probability", self.push_probability),
+            "coulomb_probability": validation.probability("coulomb_probability", self.coulomb_probability),
+            "filter_with_noise": validation.flag("filter_with_noise", self.filter_with_noise),
             "torque_filter": validation.flag("torque_filter", self.torque_filter),
             "random_direction": validation.flag("random_direction", self.random_direction),
             "coulomb": validation.choice("coulomb", self.coulomb, COULOMB_PRESETS),
         }
+        if checked["coulomb_probability"] > 0.0 and checked["coulomb"] != "off":
+            raise ConfigError(
+                f"coulomb_probability > 0 draws between 'published' and 'off'; coulomb must then be 'off', "
+                f"got coulomb={checked['coulomb']!r}"
+            )
         if self.scenario is not None:
             validation.choice("scenario", self.scenario, SCENARIOS)
             fixed = {
@@ -134,6 +148,8 @@ class Randomization:
                 "noise_probability": checked["noise_probability"] != 0.0,
                 "torque_filter": checked["torque_filter"],
                 "coulomb": checked["coulomb"] != "off",
+                "coulomb_probability": checked["coulomb_probability"] != 0.0,
+                "filter_with_noise": checked["filter_with_noise"],
             }
             clash = [name for name, given in fixed.items() if given]
             if clash:
@@ -169,6 +185,11 @@ class Randomization:
                 "duration": float(rng.uniform(*self.push_duration_range)),
                 "force": float(rng.uniform(*self.push_force_range) * rng.choice([-1.0, 1.0])),
             }
+        # drawn last and only when asked for, so the draws of the settings above stay the same
+        if self.coulomb_probability > 0.0 and rng.uniform() < self.coulomb_probability:
+            f["coulomb"] = "published"
+        if self.filter_with_noise and f["noise"]:
+            f["torque_filter"] = True
         sc: Scenario | None = options.get("scenario", SCENARIOS[self.scenario] if self.scenario else None)
         if sc is not None:
             f.update(

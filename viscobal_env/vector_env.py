@@ -35,7 +35,10 @@ per key: the single env's keys (``com`` ... ``time`` for every robot that steppe
 the reward terms, ``action_clipped``, ``diverged``, ``fell``, ``termination_reason`` (object
 array), ``episode_state_cost``, ``episode_snap_cost``, ``episode_steps`` for the robots that
 stepped) and, for the robots reset, ``factors``: a dict of arrays per factor (``push`` and the
-strings as object arrays) with its own masks.
+strings as object arrays) with its own masks. ``step_info="ends"`` leaves out the info of the
+robots whose episode goes on (a step's info then holds only the resets and, in SAME_STEP mode,
+``final_obs``/``final_info`` of the episodes that ended: all an RL training loop reads; building
+the per-robot info costs about as much as the physics of a 1 ms step).
 
 Actions: an (N, 4) array of real numbers (any real dtype), each row as the single env's action;
 an all-NaN row is that robot's give-up signal (its episode terminates without stepping), a row
@@ -135,6 +138,8 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         autoreset_mode: ``AutoresetMode`` (or its value): NEXT_STEP (default), SAME_STEP, DISABLED.
         render_mode: None or "rgb_array" (``render`` returns one frame per robot).
         frame_skip: control steps per rendered frame, as the single env's (sets ``render_fps``).
+        step_info: "all" (default: every robot's info at every step) or "ends" (only the infos
+            of episode ends and resets, module docstring).
         **env_kwargs: the single env's task arguments (stiffness_range, ..., episode_duration).
     """
 
@@ -148,9 +153,11 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
         frame_skip: int = 20,
+        step_info: str = "all",
         **env_kwargs,
     ) -> None:
         n = validation.integer("num_envs", num_envs, 1)
+        self.step_info = validation.choice("step_info", step_info, ("all", "ends"))
         if max_episode_steps is not None:
             max_episode_steps = validation.integer("max_episode_steps", max_episode_steps, 1)
         try:
@@ -316,20 +323,34 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         if self.max_episode_steps is not None:
             truncated |= self._decisions >= self.max_episode_steps  # 0 for the robots just reset
         done = terminated | truncated
+        infos = self._step_infos(done, stepped, gave_up, resetting)
+        return core.obs32.copy(), rewards, terminated, truncated, infos
+
+    def _step_infos(self, done, stepped, gave_up, resetting) -> dict[str, Any]:
+        """The step's info (``step_info``); in SAME_STEP mode resets the robots that ended."""
+        core, none = self.core, self._none
+        every = self.step_info == "all"
         if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
-            final_info = core.info_arrays(stepped & done, gave_up & done, self._none)
+            final_info = core.info_arrays(stepped & done, gave_up & done, none)
             final_obs = np.full(self.num_envs, None, dtype=object)
             for i in np.flatnonzero(done):
                 final_obs[i] = core.obs32[i].copy()
             for i in np.flatnonzero(done):
                 self._reset_robot(int(i), None)
-            infos = core.info_arrays(stepped & ~done, gave_up & ~done, done)
+            infos = (
+                core.info_arrays(stepped & ~done, gave_up & ~done, done)
+                if every
+                else core.info_arrays(none, none, done)
+            )
             infos["final_obs"], infos["_final_obs"] = final_obs, done.copy()
             infos["final_info"], infos["_final_info"] = final_info, done.copy()
-        else:
-            infos = core.info_arrays(stepped, gave_up, resetting)
-            self._needs_reset = done
-        return core.obs32.copy(), rewards, terminated, truncated, infos
+            return infos
+        self._needs_reset = done
+        if every:
+            return core.info_arrays(stepped, gave_up, resetting)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP:
+            return {}  # nobody ended, nobody was reset
+        return core.info_arrays(stepped & done, gave_up & done, resetting)  # an ending step's info, resets
 
     # ---- sub-env access (Gymnasium's call/get_attr/set_attr) ---------------------------------------
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:

@@ -25,6 +25,19 @@ VisoElasticBalance-v0: &balance
     policy_period: 10
     action_smoothing: lowpass
     smoothing_hz: 4.0
+    # The training distribution (issue 13; viscobal_env/randomization.py): ground stiffness
+    # log-uniform over [0.01, 1] (the env's default, soft to stiff), the published sensor noise
+    # in half the episodes, each noisy one with the paper's 30 Hz torque filter, the published
+    # joint Coulomb friction in half the episodes (independently), the initial CoM speed in
+    # [0, 0.2] m/s in either direction (the study's is 0.109 m/s) and a lateral push
+    # (20-80 N for 0.05-0.2 s, at 0.5-3 s) in 30 % of the episodes.
+    noise_probability: 0.5
+    filter_with_noise: true
+    coulomb_probability: 0.5
+    init_com_speed_range: [0.0, 0.2]
+    random_direction: true
+    push_probability: 0.3
+    push_force_range: [20.0, 80.0]
   # Observations range over ~1e-3 (m) to ~1e5 (N/s): normalise them. Returns reach ~6e3 (a
   # bounded reward in [0, 1] per 1 ms, summed over 10 ms, -100 on a fall): normalise them too
   # (VecNormalize gets gamma below, as in the zoo).
@@ -62,10 +75,27 @@ ViscoElasticBalance-v0: *balance
 # and low-pass filtered at 10 Hz; episodes are 600 policy steps (6 s), rewards summed per
 # 10 ms. Time-based settings below are in those 10 ms steps.
 VisoElasticBalanceResidual-v0: &residual
+  # the same training distribution as from scratch (the residual env takes the base env's
+  # arguments, except the action settings it owns)
+  env_kwargs:
+    # The training distribution (issue 13; viscobal_env/randomization.py): ground stiffness
+    # log-uniform over [0.01, 1] (the env's default, soft to stiff), the published sensor noise
+    # in half the episodes, each noisy one with the paper's 30 Hz torque filter, the published
+    # joint Coulomb friction in half the episodes (independently), the initial CoM speed in
+    # [0, 0.2] m/s in either direction (the study's is 0.109 m/s) and a lateral push
+    # (20-80 N for 0.05-0.2 s, at 0.5-3 s) in 30 % of the episodes.
+    noise_probability: 0.5
+    filter_with_noise: true
+    coulomb_probability: 0.5
+    init_com_speed_range: [0.0, 0.2]
+    random_direction: true
+    push_probability: 0.3
+    push_force_range: [20.0, 80.0]
   normalize: true
   n_envs: 8
-  # 1e6 policy steps = 10,000 s of simulated balancing (~1670 episodes)
-  n_timesteps: !!float 1e6
+  # 3e5 policy steps = 3000 s of simulated balancing (~500 episodes): the base controller runs
+  # at 1 kHz inside every step, so this is ~15 min on one core of this machine
+  n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
   # 256 steps (2.56 s) x 8 envs = 2048 samples per update
   n_steps: 256
@@ -79,7 +109,10 @@ VisoElasticBalanceResidual-v0: &residual
   # from 0 (SB3's PPO has no actor-freezing critic warm-up). Measured over 32k steps (16
   # updates, same evaluation episodes): at lin_1e-4 the evaluation state cost went from the
   # base's 1.5 mm to 7-9 mm (reward 5820 -> 4290); at lin_1e-5 it went to 1.2 mm (reward 5840).
-  learning_rate: lin_1e-5
+  # A second check, 150k steps from the base: lin_1e-5 with log_std_init -2 took the
+  # evaluation falls from 0 to 30 % (state cost 1.2 -> 8 mm); lin_3e-6 with log_std_init -3 kept
+  # the base's level (reward 5803 vs the base's 5818, 0 falls, state cost 1.3 mm): shipped.
+  learning_rate: lin_3e-6
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
@@ -87,9 +120,9 @@ VisoElasticBalanceResidual-v0: &residual
   # Plain Gaussian noise, no gSDE: the env already holds the residual 10 ms and filters it at
   # 10 Hz, so the noise reaching the torques is smooth, and PPO keeps well-behaved ratios.
   # Start as the base controller: ortho_init (SB3's default) gives the action head gain 0.01,
-  # so the mean residual starts at ~0.005; log_std_init -2 gives std 0.14 of the residual
-  # range, i.e. 0.14 % of the torque limits (~0.4 N m, ~2 N).
-  policy_kwargs: "dict(log_std_init=-2, net_arch=dict(pi=[256, 256], vf=[256, 256]))"
+  # so the mean residual starts at ~0.005; log_std_init -3 gives std 0.05 of the residual
+  # range, i.e. 0.05 % of the torque limits (~0.15 N m, ~0.7 N).
+  policy_kwargs: "dict(log_std_init=-3, net_arch=dict(pi=[256, 256], vf=[256, 256]))"
   monitor_kwargs: "dict(info_keywords=('episode_state_cost', 'episode_snap_cost'))"
 
 ViscoElasticBalanceResidual-v0: *residual

@@ -134,9 +134,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--vec-env",
-        choices=("dummy", "subproc"),
-        default="dummy",
-        help="SB3 DummyVecEnv (default: faster for this env on 2 cores, measured) or SubprocVecEnv",
+        choices=("auto", "batched", "dummy", "subproc"),
+        default="auto",
+        help="auto (default): the batched env (one compiled call steps every robot) for VisoElasticBalance-v0, "
+        "SB3's DummyVecEnv for the residual env; or force batched, dummy or SubprocVecEnv (slower on 2 cores, "
+        "measured)",
     )
     parser.add_argument(
         "--torch-threads",
