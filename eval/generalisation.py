@@ -601,7 +601,7 @@ def _agent_band(per_seed: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.
     return mean, low, high
 
 
-def _axes(alphas: Sequence[float]):
+def _axes(alphas: Sequence[float], *, training_range: bool = True):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -613,7 +613,8 @@ def _axes(alphas: Sequence[float]):
         for row, ylabel in enumerate(("stable fraction", "median state cost [m]", "median snap cost [m/s^4]")):
             ax = axes[row, col]
             ax.set_xscale("log")
-            ax.axvspan(*TRAINING_RANGE, color="0.9", zorder=0)
+            if training_range:
+                ax.axvspan(*TRAINING_RANGE, color="0.9", zorder=0)
             ax.grid(True, which="both", alpha=0.3)
             if row:
                 ax.set_yscale("log")
@@ -627,13 +628,13 @@ def _axes(alphas: Sequence[float]):
     return fig, axes, plt
 
 
-def _save(fig, plt, path: Path, note: str) -> Path:
+def _save(fig, plt, path: Path, note: str, *, training_range: bool = True) -> Path:
     from matplotlib.patches import Patch
 
-    handles, labels = fig.axes[0].get_legend_handles_labels()
-    handles.append(
-        Patch(color="0.9", label=f"agents' training range α ∈ [{TRAINING_RANGE[0]:g}, {TRAINING_RANGE[1]:g}]")
-    )
+    handles, _ = fig.axes[0].get_legend_handles_labels()
+    if training_range:
+        label = f"agents' training range α ∈ [{TRAINING_RANGE[0]:g}, {TRAINING_RANGE[1]:g}]"
+        handles.append(Patch(color="0.9", label=label))
     fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 0.025), ncol=4, fontsize=8)
     fig.text(0.01, 0.005, note, fontsize=7, color="0.3")
     fig.tight_layout(rect=(0, 0.09, 1, 1))
@@ -652,7 +653,7 @@ def plot_generalisation(rows: Sequence[dict], path: str | Path) -> Path:
     rows = [r for r in rows if nominal_factor(r) == 1.0]
     alphas = sorted({r["alpha"] for r in rows})
     fig, axes, plt = _axes(alphas)
-    per_seed = group(rows, pool_agents=False)
+    per_seed, pooled = group(rows, pool_agents=False), group(rows)
     agent_names = list(dict.fromkeys(k[1] for k in per_seed if k[0] == AGENT))
     for col, noisy in enumerate((False, True)):
         for key, by_cond in per_seed.items():
@@ -671,6 +672,13 @@ def plot_generalisation(rows: Sequence[dict], path: str | Path) -> Path:
             for row in range(3):
                 axes[row, col].plot(alphas, mean[row], marker="s", ms=4, color=color, label=label)
                 axes[row, col].fill_between(alphas, low[row], high[row], color=color, alpha=0.2, lw=0)
+            by_cond = pooled[(AGENT, name, None, 1.0)]
+            fallen = [a for (n, a), rs in by_cond.items() if n == noisy and make_cell(rs).starts_fallen]
+            if fallen:
+                label = (
+                    f"{policy_label((AGENT, name, None, 1.0), rows)}: {STARTS_FALLEN_MARK} starts below the fall height"
+                )
+                axes[0, col].plot(fallen, [0.0] * len(fallen), "x", ms=9, mew=2, color=color, ls="", label=label)
     note = (
         "costs: medians over the stable runs (no point: none stable); "
         f"agents at α with the CoM starting below {FallCriteria().min_com_height} m end at once (env's fall rule)"
@@ -683,7 +691,7 @@ def plot_mismatch(rows: Sequence[dict], path: str | Path) -> Path:
     names = {r["policy"] for r in rows if nominal_factor(r) != 1.0}
     rows = [r for r in rows if r["policy_kind"] == CONTROLLER and r["policy"] in names]
     alphas = sorted({r["alpha"] for r in rows})
-    fig, axes, plt = _axes(alphas)
+    fig, axes, plt = _axes(alphas, training_range=False)
     for col, noisy in enumerate((False, True)):
         for key, by_cond in group(rows).items():
             series = _series(by_cond, alphas, noisy)
@@ -692,7 +700,8 @@ def plot_mismatch(rows: Sequence[dict], path: str | Path) -> Path:
                     alphas, series[row], marker="o", ms=4, color=_COLORS.get(key[1]),
                     ls=_FACTOR_STYLES.get(key[3], "-."), label=policy_label(key),
                 )  # fmt: skip
-    return _save(fig, plt, Path(path), "α: the true ground; the controller is designed for its nominal α")
+    note = "α: the true ground; the controller is designed for its nominal α; costs: medians over the stable runs"
+    return _save(fig, plt, Path(path), note, training_range=False)
 
 
 # -- the whole sweep ---------------------------------------------------------------------------------------------
@@ -720,21 +729,26 @@ def generalise(
     start = time.perf_counter()
     rows = run_specs(specs, jobs=jobs, progress=progress)
     wall = time.perf_counter() - start
+    agent_dirs = sorted({s.run_dir for s in specs if s.policy_kind == AGENT})
+    note = (
+        f"`viscobal generalise --seeds {seeds} --jobs {jobs}`: {len(rows)} runs in {wall:.0f} s "
+        f"({jobs} process{'es' if jobs != 1 else ''}). Agents: "
+        + (", ".join(f"`{d}`" for d in agent_dirs) if agent_dirs else "none")
+        + "."
+    )
+    return {"runs": len(rows), "wall_s": wall, "rows": rows, **write_outputs(out, rows, note)}
+
+
+def write_outputs(out_dir: str | Path, rows: Sequence[dict], note: str = "") -> dict[str, Path | list[Path]]:
+    """Write ``generalisation.csv``, the figures and ``GENERALISATION.md`` (``note`` under its title) from rows."""
+    out = Path(out_dir)
     csv_path = write_rows(out / "generalisation.csv", rows)
     figures = [plot_generalisation(rows, out / "figures" / "generalisation.png")]
     if any(nominal_factor(r) != 1.0 for r in rows):
         figures.append(plot_mismatch(rows, out / "figures" / "generalisation_mismatch.png"))
-    agent_dirs = sorted({s.run_dir for s in specs if s.policy_kind == AGENT})
-    header = [
-        "# viscobal: stiffness generalisation and mismatch",
-        "",
-        f"`viscobal generalise --seeds {seeds} --jobs {jobs}`: {len(rows)} runs in {wall:.0f} s "
-        f"({jobs} process{'es' if jobs != 1 else ''}); rows in `generalisation.csv`. Agents: "
-        + (", ".join(f"`{d}`" for d in agent_dirs) if agent_dirs else "none")
-        + ".",
-        "",
-    ]
+    header = ["# viscobal: stiffness generalisation and mismatch", ""]
+    header += [f"{note} Rows in `generalisation.csv`." if note else "Rows in `generalisation.csv`.", ""]
     md = out / "GENERALISATION.md"
     text = "\n".join(header + report_lines(rows)) + "\n"
     atomic_write(md, lambda fh: fh.write(text.encode()))
-    return {"runs": len(rows), "wall_s": wall, "csv": csv_path, "figures": figures, "markdown": md, "rows": rows}
+    return {"csv": csv_path, "figures": figures, "markdown": md}

@@ -67,6 +67,17 @@ def test_a_controller_run_gives_a_row_and_is_deterministic():
     assert gen.execute(spec) == row
 
 
+def test_a_controller_run_is_the_grids_run_of_the_same_condition():
+    from eval.grid import RunSpec
+    from eval.grid import execute as grid_execute
+
+    for cell, alpha, noisy, seed in (("soft-noisy", 0.01, True, 2), ("medium", 0.1, False, 0)):
+        grid = grid_execute(RunSpec(cell, "tsid-adm", 6, seed, duration=0.3))["row"]
+        ours = gen.execute(gen.GenSpec("controller", "tsid-adm", 6, alpha, alpha, noisy, seed, 0.3))
+        for key in ("outcome", "stable", "state_cost", "snap_cost"):
+            assert ours[key] == grid[key], (cell, key)
+
+
 def test_an_agent_run_gives_a_row():
     pytest.importorskip("stable_baselines3")
     from agents.loader import shipped_agents
@@ -213,3 +224,8 @@ def test_generalise_rejects_a_seed_count_that_is_not_a_number(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["generalise", "--seeds", "many"])
     assert exc.value.code == 2 and "--seeds: invalid int value" in capsys.readouterr().err
+
+
+def test_rows_come_in_spec_order_whatever_the_process_count():
+    specs = gen.build_specs((0,), alphas=(0.1,), agents=[], duration=0.05, controllers=("adm-ctrl", "tsid-rigid"))
+    assert gen.run_specs(specs, jobs=2, progress=False) == gen.run_specs(specs, jobs=1, progress=False)
