@@ -82,3 +82,34 @@ def plot_learning_curves(runs: dict[str, list[str | Path]], path: str | Path, *,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+#: Figure titles of the shipped algorithms (``agents/trained/<algorithm>``).
+ALGORITHM_TITLES = {
+    "ppo": "PPO from scratch",
+    "sac": "SAC from scratch",
+    "residual-ppo": "residual PPO on TSID-Adm (step 0: the base controller)",
+}
+
+
+def plot_shipped_learning_curves(out_dir: str | Path, agents: list[tuple[str, int, Path]]) -> list[Path]:
+    """``learning_curves_<algorithm>.png`` in ``out_dir`` for each algorithm of ``agents``, every seed drawn.
+
+    Args:
+        out_dir: the figure directory.
+        agents: (algorithm, training seed, run directory), as ``agents.loader.shipped_agents()``.
+    """
+    by_algorithm: dict[str, list[Path]] = {}
+    for algorithm, _, run_dir in agents:
+        by_algorithm.setdefault(algorithm, []).append(run_dir)
+    paths = []
+    for algorithm, dirs in sorted(by_algorithm.items()):
+        title = ALGORITHM_TITLES.get(algorithm, algorithm)
+        name = f"learning_curves_{algorithm.replace('-', '_')}.png"
+        label = algorithm if algorithm not in ALGORITHM_TITLES else title.split(" (")[0]
+        paths.append(
+            plot_learning_curves(
+                {label: dirs}, Path(out_dir) / name, title=f"{title}: evaluation on the training distribution"
+            )
+        )
+    return paths

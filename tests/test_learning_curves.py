@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from eval.learning_curves import mean_and_interval, plot_learning_curves
+from eval.learning_curves import mean_and_interval, plot_learning_curves, plot_shipped_learning_curves
 
 
 def test_the_interval_is_the_t_interval_of_the_mean():
@@ -30,3 +30,18 @@ def test_a_figure_is_drawn_from_eval_logs(tmp_path):
         dirs.append(run)
     out = plot_learning_curves({"ppo": dirs}, tmp_path / "curves.png", title="t")
     assert out.stat().st_size > 10_000
+
+
+def test_one_figure_per_shipped_algorithm_with_every_seed(tmp_path):
+    agents = []
+    for algorithm in ("ppo", "residual-ppo"):
+        for seed in range(3):
+            run = tmp_path / algorithm / f"seed-{seed}"
+            run.mkdir(parents=True)
+            rows = [{"timesteps": t, "mean_state_cost_m": 0.01, "mean_snap_cost_m_s4": 100.0, "fall_rate": 0.5}
+                    for t in (0, 10)]  # fmt: skip
+            (run / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+            agents.append((algorithm, seed, run))
+    paths = plot_shipped_learning_curves(tmp_path / "figures", agents)
+    assert [p.name for p in paths] == ["learning_curves_ppo.png", "learning_curves_residual_ppo.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)
