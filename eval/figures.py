@@ -84,7 +84,7 @@ def _legend(fig, points: list[Point]) -> None:
     handles += [
         plt.Line2D(
             [], [], marker=AGENT_MARKERS.get(a, AGENT_MARKER), linestyle="", color="gray", markeredgecolor="k",
-            label=f"{agent_label(a)} (a point per training seed)",
+            label=f"{agent_label(a)} (per training seed)",
         )
         for a in algorithms
     ]  # fmt: skip
@@ -92,7 +92,8 @@ def _legend(fig, points: list[Point]) -> None:
         plt.Line2D([], [], marker="o", linestyle="", color="tab:red", label="Pareto-optimal"),
         plt.Line2D([], [], marker="o", linestyle="", color="tab:blue", label="dominated"),
     ]
-    fig.legend(handles=handles, loc="lower center", ncol=6, fontsize=8)
+    rows = math.ceil(len(handles) / 8)  # the paper's six entries on one row, and up to two agents'
+    fig.legend(handles=handles, loc="lower center", ncol=math.ceil(len(handles) / rows), fontsize=8)
 
 
 def figure6(points: list[Point], path: Path) -> Path:
