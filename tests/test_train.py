@@ -223,10 +223,11 @@ def test_hyperparameter_files_key_both_spellings_and_resolve_like_the_zoo():
             assert read_entry(path, env_id) == read_entry(path, env_id.replace("Viso", "Visco"))
     residual = load_hyperparams(ALGORITHMS["residual-ppo"])
     assert residual.model_kwargs["policy_kwargs"] == {
-        "log_std_init": -3,
+        "log_std_init": -2,
         "net_arch": {"pi": [256, 256], "vf": [256, 256]},
     }
-    assert residual.model_kwargs["learning_rate"](0.5) == pytest.approx(1.5e-6)  # lin_3e-6 at half-way
+    assert residual.model_kwargs["learning_rate"](0.5) == pytest.approx(1.5e-5)  # lin_3e-5 at half-way
+    assert residual.env_kwargs["residual_scale"] == 0.05
     assert residual.model_kwargs["gamma"] == 0.99 and "use_sde" not in residual.model_kwargs
     soft = load_hyperparams(ALGORITHMS["sac"])
     assert soft.normalize == {"norm_obs": True, "norm_reward": False, "gamma": 0.99} and soft.n_envs == 1

@@ -78,6 +78,12 @@ VisoElasticBalanceResidual-v0: &residual
   # the same training distribution as from scratch (the residual env takes the base env's
   # arguments, except the action settings it owns)
   env_kwargs:
+    # The residual may reach 5 % of the torque limits (15 N m at the hips, 75 N at the knees),
+    # five times the env's default: on this distribution TSID-Adm alone falls in half of the
+    # evaluation episodes (stiff ground with noise or Coulomb friction, pushes), and at 1 % with
+    # lr lin_3e-6 / log_std_init -3 the residual learned nothing in 150k steps (falls 50 % at 0,
+    # 50k, 100k and 150k). At 5 % with the settings below: falls 50 % -> 20 % by 150k steps.
+    residual_scale: 0.05
     # The training distribution (issue 13; viscobal_env/randomization.py): ground stiffness
     # log-uniform over [0.01, 1] (the env's default, soft to stiff), the published sensor noise
     # in half the episodes, each noisy one with the paper's 30 Hz torque filter, the published
@@ -109,10 +115,12 @@ VisoElasticBalanceResidual-v0: &residual
   # from 0 (SB3's PPO has no actor-freezing critic warm-up). Measured over 32k steps (16
   # updates, same evaluation episodes): at lin_1e-4 the evaluation state cost went from the
   # base's 1.5 mm to 7-9 mm (reward 5820 -> 4290); at lin_1e-5 it went to 1.2 mm (reward 5840).
-  # A second check, 150k steps from the base: lin_1e-5 with log_std_init -2 took the
-  # evaluation falls from 0 to 30 % (state cost 1.2 -> 8 mm); lin_3e-6 with log_std_init -3 kept
-  # the base's level (reward 5803 vs the base's 5818, 0 falls, state cost 1.3 mm): shipped.
-  learning_rate: lin_3e-6
+  # On the first training distribution (the env's defaults: noiseless, no pushes, where the
+  # base never fell), lin_1e-5 with log_std_init -2 and a 1 % residual took the evaluation
+  # falls from 0 to 30 % in 100k steps, while lin_3e-6 with log_std_init -3 kept the base's
+  # level and learned nothing. On the study's distribution the base falls in half of the
+  # episodes, and a 5 % residual learns at lin_3e-5 (see env_kwargs).
+  learning_rate: lin_3e-5
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
@@ -120,9 +128,10 @@ VisoElasticBalanceResidual-v0: &residual
   # Plain Gaussian noise, no gSDE: the env already holds the residual 10 ms and filters it at
   # 10 Hz, so the noise reaching the torques is smooth, and PPO keeps well-behaved ratios.
   # Start as the base controller: ortho_init (SB3's default) gives the action head gain 0.01,
-  # so the mean residual starts at ~0.005; log_std_init -3 gives std 0.05 of the residual
-  # range, i.e. 0.05 % of the torque limits (~0.15 N m, ~0.7 N).
-  policy_kwargs: "dict(log_std_init=-3, net_arch=dict(pi=[256, 256], vf=[256, 256]))"
+  # so the mean residual starts at ~0.005; log_std_init -2 gives std 0.14 of the residual
+  # range, i.e. 0.7 % of the torque limits at residual_scale 0.05 (~2 N m, ~10 N), held 10 ms
+  # and low-passed at 10 Hz.
+  policy_kwargs: "dict(log_std_init=-2, net_arch=dict(pi=[256, 256], vf=[256, 256]))"
   monitor_kwargs: "dict(info_keywords=('episode_state_cost', 'episode_snap_cost'))"
 
 ViscoElasticBalanceResidual-v0: *residual
