@@ -243,9 +243,9 @@ def agent_section(points: list[Point], optimal: set) -> list[str]:
 
 def write_report(
     path: str | Path, points: list[Point], *, figures: list[str], missing: list[str], header: list[str],
-    sensitivity: list[str] | None = None,
+    sensitivity: list[str] | None = None, generalisation: list[str] | None = None,
 ) -> Path:  # fmt: skip
-    """Write REPORT.md next to the results."""
+    """Write REPORT.md next to the results (``generalisation``: the lines of that sweep's section)."""
     stability, summary = _stability_rows(points)
     optimal = pareto_optimal(points)
     lines = ["# viscobal reproduction of Flayols et al. (2021), Figure 6 and Tests A-D", "", *header, ""]
@@ -302,6 +302,8 @@ def write_report(
     lines += [f"- {d}" for d in KNOWN_DEVIATIONS]
     if sensitivity:
         lines += ["", "## Sensitivity to the proposed model parameters", "", *sensitivity]
+    if generalisation:
+        lines += ["", *generalisation]
     lines += ["", "## Figures", ""] + [f"- [{Path(f).name}](figures/{Path(f).name})" for f in figures]
     if missing:
         lines += ["", "Not drawn (their runs are not in these results):", ""] + [f"- {m}" for m in missing]

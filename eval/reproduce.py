@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import sys
 import tempfile
 import time
@@ -86,6 +87,7 @@ def reproduce(
     gain_scale: float = 1.0,
     agents: bool = False,
     agents_root: str | Path | None = None,
+    generalisation: bool = False,
 ) -> dict:
     """Run the grid (valid cached runs are reused), then write results.csv, figures/ and REPORT.md.
 
@@ -98,7 +100,12 @@ def reproduce(
     probe that no verdict hinges on rounding; ``seeds`` noise seeds per noisy point. With
     ``agents``, every trained agent under ``agents_root`` (default ``agents/trained/``) also runs
     the grid's cells with the same noise seeds (``eval.grid.build_agent_grid``), into the same
-    results, Figure 6 and a report section of their own.
+    results, Figure 6 and a report section of their own, and their learning curves are drawn
+    from the training logs shipped with them (``figures/learning_curves_<algorithm>.png``).
+    With ``generalisation``, also run the stiffness sweep of ``eval.generalisation`` (every
+    controller at its best gain set, the controllers with a mismatched nominal stiffness, and the
+    agents when ``agents``; ``seeds`` noise seeds capped at its default of 10) into ``out`` and add
+    its section to the report.
 
     Returns:
         {"runs": number of runs, "new_runs": runs executed now, "reused": valid cache entries
@@ -136,6 +143,20 @@ def reproduce(
                 discard_invalid(out, spec)
     points = aggregate(sweep.rows)
     figures, missing = make_figures(out, points)
+    if agents:
+        from eval.learning_curves import plot_shipped_learning_curves
+
+        figures += plot_shipped_learning_curves(out / "figures", found)
+    sweep_lines = None
+    if generalisation:
+        from eval import generalisation as stiffness_sweep
+
+        seeds_swept = min(seeds, stiffness_sweep.DEFAULT_SEEDS)
+        swept = stiffness_sweep.generalise(
+            out, seeds=seeds_swept, jobs=jobs or os.cpu_count() or 1, agents=found, progress=progress
+        )
+        figures += swept["figures"]
+        sweep_lines = stiffness_sweep.report_lines(swept["rows"])
     timing = {
         "runs": len(specs),
         "new_runs": sweep.executed,
@@ -165,6 +186,6 @@ def reproduce(
         table = json.loads((out / "sensitivity.json").read_text())
     report = write_report(
         out / "REPORT.md", points, figures=[str(f) for f in figures], missing=missing, header=header,
-        sensitivity=sensitivity_lines(table) if table else None,
+        sensitivity=sensitivity_lines(table) if table else None, generalisation=sweep_lines,
     )  # fmt: skip
     return {**timing, "report": report, "figures": figures, "missing": missing}

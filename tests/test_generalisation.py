@@ -229,3 +229,37 @@ def test_generalise_rejects_a_seed_count_that_is_not_a_number(capsys):
 def test_rows_come_in_spec_order_whatever_the_process_count():
     specs = gen.build_specs((0,), alphas=(0.1,), agents=[], duration=0.05, controllers=("adm-ctrl", "tsid-rigid"))
     assert gen.run_specs(specs, jobs=2, progress=False) == gen.run_specs(specs, jobs=1, progress=False)
+
+
+def test_reproduce_with_generalisation_adds_the_sweep_section(tmp_path, monkeypatch):
+    import eval.reproduce as reproduce_module
+    from eval.runner import Sweep
+
+    calls = []
+
+    def fake_generalise(out, **kwargs):
+        calls.append(kwargs)
+        return {"rows": _synthetic_rows(), "figures": []}
+
+    monkeypatch.setattr(reproduce_module, "run_grid", lambda specs, out, **kw: Sweep([], 0, 0, {}))
+    monkeypatch.setattr(gen, "generalise", fake_generalise)
+    result = reproduce_module.reproduce(tmp_path, quick=True, progress=False, seeds=20, generalisation=True)
+    report = result["report"].read_text()
+    assert "## Stiffness generalisation and mismatch" in report
+    assert calls[0]["seeds"] == gen.DEFAULT_SEEDS and calls[0]["agents"] == []  # 20 seeds capped at 10
+    plain = reproduce_module.reproduce(tmp_path, quick=True, progress=False)["report"].read_text()
+    assert "Stiffness generalisation" not in plain and len(calls) == 1
+
+
+def test_cli_reproduce_passes_generalisation(tmp_path, monkeypatch):
+    import eval.reproduce as reproduce_module
+
+    calls = []
+
+    def fake(out, **kwargs):
+        calls.append(kwargs)
+        return {"runs": 0, "new_runs": 0, "wall_s": 0.0, "report": "r", "missing": []}
+
+    monkeypatch.setattr(reproduce_module, "reproduce", fake)
+    assert main(["reproduce", "--out", str(tmp_path), "--generalisation"]) == 0
+    assert calls[0]["generalisation"] is True

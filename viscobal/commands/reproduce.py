@@ -39,7 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--agents",
         action="store_true",
         help="also score every shipped learned agent (agents/trained/<algorithm>/seed-<n>) on the same cells and "
-        "noise seeds: rows with policy_kind=agent, points in Figure 6, a report section (needs the rl extra)",
+        "noise seeds: rows with policy_kind=agent, points in Figure 6, a report section, their learning curves "
+        "(needs the rl extra)",
+    )
+    parser.add_argument(
+        "--generalisation",
+        action="store_true",
+        help="also run the stiffness sweep of `viscobal generalise` (alpha 0.003-3, noiseless and noisy, the "
+        "controllers with a wrong nominal stiffness; the agents too with --agents) and add it to the report",
     )
 
 
@@ -52,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     result = reproduce(
         args.out, quick=args.quick, seeds=args.seeds, jobs=args.jobs, backend=args.backend, address=args.address,
         sensitivity=args.sensitivity, gain_scale=args.gain_scale, agents=args.agents,
+        generalisation=args.generalisation,
     )  # fmt: skip
     print(f"{result['runs']} runs ({result['new_runs']} new) in {result['wall_s']:.1f} s; wrote {result['report']}")
     for missing in result["missing"]:
