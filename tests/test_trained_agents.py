@@ -8,9 +8,11 @@ import pytest
 
 import viscobal_env  # noqa: F401  (registers the ids)
 from agents.loader import load_agent
+from eval.agent_episode import evaluation_env_kwargs
 
 TRAINED = Path(__file__).parents[1] / "agents" / "trained"
 RUNS = sorted(p.parent for p in TRAINED.glob("*/seed-*/model.zip"))
+PPO_RUNS = [run for run in RUNS if run.parent.name == "ppo"]
 
 
 def test_every_shipped_agent_has_a_card_and_its_curve():
@@ -24,7 +26,8 @@ def test_every_shipped_agent_has_a_card_and_its_curve():
 @pytest.mark.parametrize("run", RUNS, ids=lambda p: f"{p.parent.name}-{p.name}")
 def test_a_shipped_agent_stands_a_short_episode_on_medium_ground(run):
     agent = load_agent(run)
-    env = gym.make(agent.env_id, scenario="medium", episode_duration=1.0, **agent.env_kwargs)
+    # the agent's action settings without its training distribution, which the scenario replaces
+    env = gym.make(agent.env_id, scenario="medium", episode_duration=1.0, **evaluation_env_kwargs(agent.env_kwargs))
     obs, _ = env.reset(seed=0)
     while True:
         action, _ = agent.predict(obs, deterministic=True)
@@ -36,11 +39,11 @@ def test_a_shipped_agent_stands_a_short_episode_on_medium_ground(run):
     assert info["episode_state_cost"] < 0.01
 
 
-@pytest.mark.parametrize("run", RUNS, ids=lambda p: f"{p.parent.name}-{p.name}")
-def test_a_shipped_agent_stands_six_seconds_on_medium_ground_in_most_episodes(run):
+@pytest.mark.parametrize("run", PPO_RUNS, ids=lambda p: f"{p.parent.name}-{p.name}")
+def test_a_shipped_ppo_agent_stands_six_seconds_on_medium_ground_in_most_episodes(run):
     """Issue 12's bar for PPO from scratch: >= 80 % of evaluation episodes stand the full 6 s."""
     agent = load_agent(run)
-    env = gym.make(agent.env_id, scenario="medium", **agent.env_kwargs)
+    env = gym.make(agent.env_id, scenario="medium", **evaluation_env_kwargs(agent.env_kwargs))
     standing = 0
     for episode in range(20):
         obs, _ = env.reset(seed=1000 + episode)
