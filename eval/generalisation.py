@@ -76,7 +76,7 @@ from eval.analysis import counts_as_stable
 from eval.episode import run_episode
 from eval.grid import CONTROLLER_ORDER, FIGURE6_CELLS, estimator_for
 from eval.metrics import UNSTABLE_STATE_COST, score_run
-from eval.runner import atomic_write, process_pool
+from eval.runner import atomic_write, process_pool, read_typed_csv
 from viscobal_env.errors import ConfigError
 from viscobal_env.falls import FallCriteria
 from viscobal_env.scenarios import Scenario
@@ -325,22 +325,12 @@ def write_rows(path: str | Path, rows: Sequence[dict]) -> Path:
 
 def read_rows(path: str | Path) -> list[dict]:
     """The rows of ``generalisation.csv`` with their types restored."""
-    ints, bools, strings = {"gain_index", "training_seed", "seed"}, {"noisy", "stable"}, {"policy_kind", "policy"}
-    out = []
-    with open(path, newline="") as fh:
-        for raw in csv.DictReader(fh):
-            row = {}
-            for key, value in raw.items():
-                if key in ints:
-                    row[key] = int(value) if value != "" else None
-                elif key in bools:
-                    row[key] = value == "True"
-                elif key in strings or key in ("outcome", "reason"):
-                    row[key] = value
-                else:
-                    row[key] = float(value)
-            out.append(row)
-    return out
+    return read_typed_csv(
+        path,
+        ints={"gain_index", "training_seed", "seed"},
+        bools={"noisy", "stable"},
+        strings={"policy_kind", "policy", "outcome", "reason"},
+    )
 
 
 # -- the best gain set rule --------------------------------------------------------------------------------------

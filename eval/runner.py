@@ -277,17 +277,19 @@ def write_results_csv(path: Path, rows: Sequence[dict]) -> Path:
     return Path(path)
 
 
-def read_results_csv(path: Path) -> list[dict]:
-    """Rows of ``results.csv`` with their types restored."""
-    ints, bools = {"gain_index", "seed"}, {"noisy", "coulomb", "stable"}
-    strings = {"controller", "outcome", "reason", "scenario", "policy_kind"}
+def read_typed_csv(path: str | Path, *, ints: set[str], bools: set[str], strings: set[str]) -> list[dict]:
+    """Rows of a CSV written by this package with their types restored.
+
+    ``ints`` become ints (an empty cell None), ``bools`` bools ("True"/"False"), ``strings`` stay
+    strings, every other column becomes a float.
+    """
     out = []
     with open(path, newline="") as fh:
         for raw in csv.DictReader(fh):
-            row = {}
+            row: dict = {}
             for key, value in raw.items():
                 if key in ints:
-                    row[key] = int(value)
+                    row[key] = int(value) if value != "" else None
                 elif key in bools:
                     row[key] = value == "True"
                 elif key in strings:
@@ -296,6 +298,16 @@ def read_results_csv(path: Path) -> list[dict]:
                     row[key] = float(value)
             out.append(row)
     return out
+
+
+def read_results_csv(path: Path) -> list[dict]:
+    """Rows of ``results.csv`` with their types restored."""
+    return read_typed_csv(
+        path,
+        ints={"gain_index", "seed"},
+        bools={"noisy", "coulomb", "stable"},
+        strings={"controller", "outcome", "reason", "scenario", "policy_kind"},
+    )
 
 
 class _Progress:
