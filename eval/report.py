@@ -171,6 +171,34 @@ def _ratio(agent: float, controller: float) -> str:
     return f"{agent / controller:.3g}x" if math.isfinite(agent) and controller > 0 else "–"
 
 
+def _agent_goal_lines(summaries: list, optimal: set) -> list[str]:
+    """Per algorithm, over the six Figure-6 cells: where every seed is stable and where a seed is on the front.
+
+    For residual PPO this is the goal beyond the paper: stable in all six cells (20 noise seeds
+    where noisy) and Pareto-optimal in at least four.
+    """
+    lines = ["Over the six Figure-6 cells:", ""]
+    for algorithm in sorted({s.algorithm for s in summaries}):
+        mine = [s for s in summaries if s.algorithm == algorithm and s.scenario in FIGURE6_CELLS]
+        all_stable = [s.scenario for s in mine if len(s.stable_points) == len(s.points)]
+        some_stable = [s.scenario for s in mine if s.stable_points and s.scenario not in all_stable]
+        on_front = [
+            s.scenario for s in mine if any((p.scenario, p.controller, p.gain_index) in optimal for p in s.points)
+        ]
+        text = (
+            f"- **{agent_label(algorithm)}**: every training seed stable in {len(all_stable)} of {len(mine)} cells"
+            f" ({', '.join(all_stable) or 'none'}); some seeds only in {', '.join(some_stable) or 'none'}; "
+            f"a seed on the Pareto front in {len(on_front)} of {len(mine)} ({', '.join(on_front) or 'none'})."
+        )
+        if algorithm == "residual-ppo":
+            met = len(all_stable) == len(FIGURE6_CELLS) and len(on_front) >= 4
+            text += " The goal beyond the paper (stable in all six cells and on the front in at least four) is " + (
+                "met." if met else "not met."
+            )
+        lines.append(text)
+    return lines
+
+
 def agent_section(points: list[Point], optimal: set) -> list[str]:
     """The section "Learned agents vs the paper's controllers" (every agent point of ``points``)."""
     summaries = agent_summaries(points)
@@ -214,6 +242,7 @@ def agent_section(points: list[Point], optimal: set) -> list[str]:
             f"| {len(s.stable_points)}/{len(s.points)} | {_interval(s.state_cost)} | {_interval(s.snap_cost)} "
             f"| {', '.join(map(str, front)) or 'none'} | {best_text} | {ratios} |"
         )
+    lines += ["", *_agent_goal_lines(summaries, optimal)]
     lines += [
         "",
         "Per training seed: stable noise seeds, the seed's costs (when counted stable), Pareto membership "

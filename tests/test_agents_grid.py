@@ -142,9 +142,22 @@ def test_report_section_renders_from_synthetic_rows(tmp_path):
     for seed in (0, 1, 2):
         assert f"| medium-noisy | PPO seed {seed} |" in section  # every training seed listed
     assert "| medium-noisy | PPO seed 2 | 10/20 | – (not counted stable) |" in section
+    assert "- **PPO**: every training seed stable in 0 of 1 cells (none); some seeds only in medium-noisy;" in section
     assert "2 of 2 stable controller points" in section  # seed 1: 0.003 m and 4e4 are above both
     # the paper's comparisons count controllers only
     assert "here: 1 TSID-Rigid, 1 TSID-Adm (" in text and "(the front of the controllers alone)." in text
+
+
+def test_the_residual_goal_is_judged_over_the_six_figure6_cells(tmp_path):
+    rows = []
+    for cell in ("soft", "medium", "stiff", "soft-noisy", "medium-noisy", "stiff-noisy"):
+        n = 20 if cell.endswith("noisy") else 1
+        rows += _controller_rows(cell, "tsid-adm", 6, 0.002, 500.0)
+        for seed in range(3):
+            rows += _agent_rows(cell, "residual-ppo", seed, [True] * n, state=0.001, snap=400.0 + seed)
+    text = write_report(tmp_path / "REPORT.md", aggregate(rows), figures=[], missing=[], header=[]).read_text()
+    assert "every training seed stable in 6 of 6 cells" in text and "front in 6 of 6" in text
+    assert "(stable in all six cells and on the front in at least four) is met." in text
 
 
 def test_figure6_draws_agents_beyond_the_paper_axes(tmp_path):
