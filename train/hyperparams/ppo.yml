@@ -8,11 +8,10 @@
 # tuning study). No env_wrapper: the time limit is a truncation, which SB3 bootstraps.
 
 # --- from scratch: joint targets every 10 ms -----------------------------------------------
-# Measured (one seed, `viscobal train ppo` with this entry, 300k steps in 174 s on 2 cores):
-# evaluation falls 80 % -> 0 % by 150k steps on the training distribution (stiffness
-# log-uniform over [0.01, 1]), state cost 1.9 mm at 300k; on medium ground 20/20 episodes stand
-# 6 s (state cost 1.8 mm) -- but the snap cost stays at 1e4-1e5 m/s^4, 10-1000x the paper's
-# controllers. The first version of this entry (raw torques every 1 ms, gSDE, lr 3e-5) still
+# Measured (the shipped agents/trained/ppo, 3 seeds x 500k steps, 4.5-10.6 min each on the
+# shared 2 cores): evaluation falls 80-90 % -> 0 % by 200k steps on the training distribution
+# below, state cost 1.1-2.3 mm at 500k -- but the snap cost rises to 1-1.5e5 m/s^4, 10-1000x
+# the paper's controllers'. (On the first, noiseless distribution: the same within 300k steps.) The first version of this entry (raw torques every 1 ms, gSDE, lr 3e-5) still
 # fell in every evaluation episode after 700k steps; raw 1 kHz torques give no gravity support
 # at a = 0 and 1 kHz exploration noise wrecks the snap cost.
 VisoElasticBalance-v0: &balance

@@ -5,6 +5,10 @@
 # step per env step, automatic entropy coefficient). The env's settings are ppo.yml's: joint
 # targets about the reset posture every 10 ms, low-passed at 4 Hz, tracked by the 1 kHz joint
 # PD, on the same training distribution; the time-based settings are in those 10 ms steps.
+# Measured (the shipped agents/trained/sac, 3 seeds x 150k steps, 27-38 min each on shared
+# cores): evaluation falls 80-100 % -> 0-10 %, but the CoM drifts (state cost 0.13-0.44 m, past
+# the paper's 0.07 m stability bound) and the snap cost is ~5e5 m/s^4: the bounded reward's
+# alive term outweighs its position term once the robot stands. Not tuned further.
 
 VisoElasticBalance-v0: &balance
   env_kwargs:
