@@ -14,7 +14,7 @@ TRAINED = Path(__file__).parents[1] / "agents" / "trained"
 RUNS = sorted(p.parent for p in TRAINED.glob("*/seed-*/model.zip"))
 PPO_RUNS = [run for run in RUNS if run.parent.name == "ppo"]
 #: Algorithms whose shipped agents hold the CoM within 1 cm on medium ground; SAC's stand but
-#: drift 8-44 cm (README, "Learned agents"), beyond the paper's 7 cm stability bound.
+#: drift 0.1-0.8 m (README, "Learned agents"), beyond the paper's 7 cm stability bound.
 PRECISE = ("ppo", "residual-ppo")
 
 
@@ -57,3 +57,31 @@ def test_a_shipped_ppo_agent_stands_six_seconds_on_medium_ground_in_most_episode
                 break
         standing += truncated and not terminated
     assert standing >= 16, f"{standing}/20 episodes stood 6 s"
+
+
+RESIDUAL_RUNS = [run for run in RUNS if run.parent.name == "residual-ppo"]
+
+
+@pytest.mark.parametrize("run", RESIDUAL_RUNS, ids=lambda p: p.name)
+def test_the_shipped_residual_breaks_its_base_on_stiff_ground(run):
+    """README's negative result: TSID-Adm (#5 on stiff ground) stands; with the residual it falls."""
+    from eval.agent_episode import run_agent_episode
+    from eval.residual_vs_base import ZeroResidual
+    from viscobal_env.scenarios import SCENARIOS
+
+    agent = load_agent(run)
+    base = ZeroResidual()
+    base.env_id, base.env_kwargs = agent.env_id, agent.env_kwargs
+    assert run_agent_episode(base, SCENARIOS["stiff"], seed=0, duration=1.0).outcome == "completed"
+    episode = run_agent_episode(agent, SCENARIOS["stiff"], seed=0, duration=1.0)
+    assert episode.outcome == "fell" and episode.duration < 0.7  # 0.38-0.58 s
+
+
+def test_residual_vs_base_compares_on_the_same_episodes():
+    from eval.residual_vs_base import compare
+
+    out = compare(RESIDUAL_RUNS[:1], 2)
+    assert out["episodes"] == 2 and set(out["base"]) == {"falls", "mean_return", "mean_state_cost_m",
+                                                         "median_snap_cost_m_s4"}  # fmt: skip
+    mine = out[str(RESIDUAL_RUNS[0])]
+    assert 0 <= mine["falls_where_base_stood"] <= 2 and 0 <= mine["episodes_with_lower_return"] <= 2

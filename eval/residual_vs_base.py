@@ -1,0 +1,79 @@
+"""A residual agent against its base controller alone, on the same episodes of its training distribution.
+
+    python -m eval.residual_vs_base 30 agents/trained/residual-ppo/seed-0 agents/trained/residual-ppo/seed-1
+
+runs the residual env of the first agent's card (its training distribution) for ``n`` fresh
+episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a training or evaluation
+episode) once with a zero residual -- the base controller alone -- and once per agent, and prints
+per policy: the fall rate, the mean return, the mean state cost of the episodes that stood, the
+median snap cost, and per agent the episodes where it fell while the base stood (and the
+reverse) and those where its return is lower. This is the check behind "never worse than its
+base" in README.md.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+class ZeroResidual:
+    """The base controller alone: a zero residual, with ``LearnedPolicy``'s ``predict``."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """Zero residual torques."""
+        return np.zeros(4, dtype=np.float32), None
+
+
+def summary(episodes: list[dict]) -> dict:
+    """Fall rate, mean return, mean state cost [m] and median snap cost [m/s^4] of the episodes that stood."""
+    stood = [e for e in episodes if not e["terminated"]]
+    return {
+        "falls": float(np.mean([e["terminated"] for e in episodes])),
+        "mean_return": float(np.mean([e["return"] for e in episodes])),
+        "mean_state_cost_m": float(np.mean([e["state_cost_m"] for e in stood])) if stood else float("nan"),
+        "median_snap_cost_m_s4": float(np.median([e["snap_cost_m_s4"] for e in stood])) if stood else float("nan"),
+    }
+
+
+def compare(run_dirs: list[str | Path], n_episodes: int) -> dict:
+    """The base alone and each residual agent of ``run_dirs`` on the same ``n_episodes`` episodes."""
+    import gymnasium as gym
+    import torch
+
+    import viscobal_env  # noqa: F401  (registers the ids)
+    from agents.loader import load_agent
+    from train.callbacks import EVAL_SEED_BASE, run_episodes
+
+    torch.set_num_threads(1)
+    agents = [load_agent(d) for d in run_dirs]
+    env = gym.make(agents[0].env_id, **agents[0].env_kwargs)
+    seeds = [EVAL_SEED_BASE + 10_000 + k for k in range(n_episodes)]
+    base = run_episodes(ZeroResidual(), env, seeds)
+    out = {"episodes": n_episodes, "base": summary(base)}
+    for run_dir, agent in zip(run_dirs, agents, strict=True):
+        mine = run_episodes(agent, env, seeds)
+        pairs = list(zip(base, mine, strict=True))
+        out[str(run_dir)] = {
+            **summary(mine),
+            "falls_where_base_stood": sum(m["terminated"] and not b["terminated"] for b, m in pairs),
+            "stands_where_base_fell": sum(b["terminated"] and not m["terminated"] for b, m in pairs),
+            "episodes_with_lower_return": sum(m["return"] < b["return"] for b, m in pairs),
+        }
+    return out
+
+
+def main(argv: list[str]) -> int:
+    """``python -m eval.residual_vs_base N RUN_DIR ...``: print the comparison as JSON."""
+    if len(argv) < 2 or not argv[0].isdigit() or int(argv[0]) < 1:
+        print("usage: python -m eval.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ...", file=sys.stderr)
+        return 2
+    print(json.dumps(compare(argv[1:], int(argv[0])), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
