@@ -625,11 +625,11 @@ def _save(fig, plt, path: Path, note: str, *, training_range: bool = True) -> Pa
     if training_range:
         label = f"agents' training range α ∈ [{TRAINING_RANGE[0]:g}, {TRAINING_RANGE[1]:g}]"
         handles.append(Patch(color="0.9", label=label))
-    fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 0.025), ncol=4, fontsize=8)
+    fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 0.025), ncol=3, fontsize=8)
     fig.text(0.01, 0.005, note, fontsize=7, color="0.3")
-    fig.tight_layout(rect=(0, 0.09, 1, 1))
+    fig.tight_layout(rect=(0, 0.11, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legend's rows grow with the number of agents
     plt.close(fig)
     return path
 
@@ -719,7 +719,7 @@ def generalise(
     start = time.perf_counter()
     rows = run_specs(specs, jobs=jobs, progress=progress)
     wall = time.perf_counter() - start
-    agent_dirs = sorted({s.run_dir for s in specs if s.policy_kind == AGENT})
+    agent_dirs = sorted({_shown(s.run_dir) for s in specs if s.policy_kind == AGENT})
     note = (
         f"`viscobal generalise --seeds {seeds} --jobs {jobs}`: {len(rows)} runs in {wall:.0f} s "
         f"({jobs} process{'es' if jobs != 1 else ''}). Agents: "
@@ -727,6 +727,14 @@ def generalise(
         + "."
     )
     return {"runs": len(rows), "wall_s": wall, "rows": rows, **write_outputs(out, rows, note)}
+
+
+def _shown(path: str | Path) -> str:
+    """``path`` relative to the working directory when inside it (no machine-specific prefix in reports)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def write_outputs(out_dir: str | Path, rows: Sequence[dict], note: str = "") -> dict[str, Path | list[Path]]:
