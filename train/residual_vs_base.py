@@ -1,6 +1,6 @@
 """A residual agent against its base controller alone, on the same episodes of its training distribution.
 
-    python -m eval.residual_vs_base 30 agents/trained/residual-ppo/seed-0 agents/trained/residual-ppo/seed-1
+    python -m train.residual_vs_base 30 agents/trained/residual-ppo/seed-0 agents/trained/residual-ppo/seed-1
 
 runs the residual env of the first agent's card (its training distribution) for ``n`` fresh
 episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a training or evaluation
@@ -67,9 +67,9 @@ def compare(run_dirs: list[str | Path], n_episodes: int) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m eval.residual_vs_base N RUN_DIR ...``: print the comparison as JSON."""
+    """``python -m train.residual_vs_base N RUN_DIR ...``: print the comparison as JSON."""
     if len(argv) < 2 or not argv[0].isdigit() or int(argv[0]) < 1:
-        print("usage: python -m eval.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ...", file=sys.stderr)
+        print("usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ...", file=sys.stderr)
         return 2
     print(json.dumps(compare(argv[1:], int(argv[0])), indent=1))
     return 0
