@@ -66,7 +66,7 @@ RESIDUAL_RUNS = [run for run in RUNS if run.parent.name == "residual-ppo"]
 def test_the_shipped_residual_breaks_its_base_on_stiff_ground(run):
     """README's negative result: TSID-Adm (#5 on stiff ground) stands; with the residual it falls."""
     from eval.agent_episode import run_agent_episode
-    from eval.residual_vs_base import ZeroResidual
+    from train.residual_vs_base import ZeroResidual
     from viscobal_env.scenarios import SCENARIOS
 
     agent = load_agent(run)
@@ -78,7 +78,7 @@ def test_the_shipped_residual_breaks_its_base_on_stiff_ground(run):
 
 
 def test_residual_vs_base_compares_on_the_same_episodes():
-    from eval.residual_vs_base import compare
+    from train.residual_vs_base import compare
 
     out = compare(RESIDUAL_RUNS[:1], 2)
     assert out["episodes"] == 2 and set(out["base"]) == {"falls", "mean_return", "mean_state_cost_m",
