@@ -187,8 +187,9 @@ def _agent_goal_lines(summaries: list, optimal: set) -> list[str]:
         ]
         text = (
             f"- **{agent_label(algorithm)}**: every training seed stable in {len(all_stable)} of {len(mine)} cells"
-            f" ({', '.join(all_stable) or 'none'}); some seeds only in {', '.join(some_stable) or 'none'}; "
-            f"a seed on the Pareto front in {len(on_front)} of {len(mine)} ({', '.join(on_front) or 'none'})."
+            f" ({', '.join(all_stable) or 'none'}), some of its seeds in {len(some_stable)} more"
+            f" ({', '.join(some_stable) or 'none'}); a seed on the Pareto front in {len(on_front)} of {len(mine)}"
+            f" ({', '.join(on_front) or 'none'})."
         )
         if algorithm == "residual-ppo":
             met = len(all_stable) == len(FIGURE6_CELLS) and len(on_front) >= 4

@@ -142,7 +142,10 @@ def test_report_section_renders_from_synthetic_rows(tmp_path):
     for seed in (0, 1, 2):
         assert f"| medium-noisy | PPO seed {seed} |" in section  # every training seed listed
     assert "| medium-noisy | PPO seed 2 | 10/20 | – (not counted stable) |" in section
-    assert "- **PPO**: every training seed stable in 0 of 1 cells (none); some seeds only in medium-noisy;" in section
+    assert (
+        "- **PPO**: every training seed stable in 0 of 1 cells (none), some of its seeds in 1 more (medium-noisy);"
+        in section
+    )
     assert "2 of 2 stable controller points" in section  # seed 1: 0.003 m and 4e4 are above both
     # the paper's comparisons count controllers only
     assert "here: 1 TSID-Rigid, 1 TSID-Adm (" in text and "(the front of the controllers alone)." in text
