@@ -82,6 +82,9 @@ VisoElasticBalanceResidual-v0: &residual
     # evaluation episodes (stiff ground with noise or Coulomb friction, pushes), and at 1 % with
     # lr lin_3e-6 / log_std_init -3 the residual learned nothing in 150k steps (falls 50 % at 0,
     # 50k, 100k and 150k). At 5 % with the settings below: falls 50 % -> 20 % by 150k steps.
+    # Also tried, not shipped: 1 % at lin_3e-5 (2 seeds x 300k): falls 50 % -> 40 % on the
+    # evaluation episodes, and like the shipped 5 % it topples TSID-Adm on stiff ground (falls
+    # within 0.6 s where the base stands) and adds one fall in 30 fresh episodes.
     residual_scale: 0.05
     # The training distribution (issue 13; viscobal_env/randomization.py): ground stiffness
     # log-uniform over [0.01, 1] (the env's default, soft to stiff), the published sensor noise
