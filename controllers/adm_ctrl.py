@@ -121,11 +121,7 @@ class AdmCtrl:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
         if self._compiled:
-            failed = ck.adm_ctrl_step(
-                ck.STAGE_ALL, est.terms.buffer, est.vector, meas.q, meas.v, self._params, *self._fd_ws, *self._ik_ws
-            )
-            if failed:
-                self._raise_failed(failed)
+            self._step(ck.STAGE_ALL, est, meas)
         else:  # the "osqp" backend solves the force QP in Python
             self._step(ck.STAGE_LOAD, est, meas)
             self._forces.qp.solve_in_place()
@@ -136,8 +132,5 @@ class AdmCtrl:
         failed = ck.adm_ctrl_step(
             stage, est.terms.buffer, est.vector, meas.q, meas.v, self._params, *self._fd_ws, *self._ik_ws
         )
-        if failed:
-            self._raise_failed(failed)
-
-    def _raise_failed(self, failed: int) -> None:
-        (self._forces.qp, self._ik)[failed - 1].check()
+        if failed:  # the QP that failed: 1 the force QP, 2 the IK QP
+            (self._forces.qp, self._ik)[failed - 1].check()

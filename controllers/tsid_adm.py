@@ -137,12 +137,7 @@ class TsidAdm:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
         if self._compiled:
-            failed = ck.tsid_adm_step(
-                ck.STAGE_ALL, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._fd_ws,
-                *self._qp_ws,
-            )  # fmt: skip
-            if failed:
-                self._raise_failed(failed)
+            self._step(ck.STAGE_ALL, est, meas)
         else:  # the "osqp" backend solves the force QP in Python
             self._step(ck.STAGE_LOAD, est, meas)
             self._forces.qp.solve_in_place()
@@ -153,8 +148,5 @@ class TsidAdm:
         failed = ck.tsid_adm_step(
             stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._fd_ws, *self._qp_ws
         )
-        if failed:
-            self._raise_failed(failed)
-
-    def _raise_failed(self, failed: int) -> None:
-        (self._forces.qp, self._qp)[failed - 1].check()
+        if failed:  # the QP that failed: 1 the force QP, 2 the whole-body QP
+            (self._forces.qp, self._qp)[failed - 1].check()

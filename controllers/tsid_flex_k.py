@@ -201,10 +201,7 @@ class TsidFlexK:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas, self._force_acc)  # u = f''_d of the previous step
         if self._compiled:
-            if ck.flex_k_step(
-                ck.STAGE_ALL, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._qp_ws
-            ):
-                self._qp.check()
+            self._step(ck.STAGE_ALL, est, meas)
         else:  # the "osqp" backend solves in Python
             self._step(ck.STAGE_LOAD, est, meas)
             self._qp.solve_in_place()

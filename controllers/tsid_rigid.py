@@ -116,10 +116,7 @@ class TsidRigid:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
         if self._compiled:
-            if ck.tsid_rigid_step(
-                ck.STAGE_ALL, est.terms.buffer, est.vector, meas.q, meas.v, self._params, *self._qp_ws
-            ):
-                self._qp.check()
+            self._step(ck.STAGE_ALL, est, meas)
         else:  # the "osqp" backend solves in Python
             self._step(ck.STAGE_LOAD, est, meas)
             self._qp.solve_in_place()

@@ -54,7 +54,7 @@ class AgentEpisode:
     """The outcome and the paper's scores of one agent episode."""
 
     outcome: str  # "completed", "fell", "diverged", "policy-failed" or "controller-failed" (residual base)
-    reason: str  # why it did not complete ("" when it did, or when it completed unstable: see stable)
+    reason: str  # why it is unstable: the env's termination reason, or the state cost over the bound ("" if stable)
     stable: bool  # completed with a state cost <= UNSTABLE_STATE_COST
     state_cost: float  # [m] RMS |c - c*| over the episode's 1 kHz samples (NaN when not completed)
     snap_cost: float  # [m/s^4] RMS CoM snap (NaN when not completed)
@@ -114,19 +114,22 @@ def run_agent_episode(policy, condition: Scenario, seed: int, duration: float = 
     return AgentEpisode("completed", reason, stable, state_cost, snap_cost, reached, np.array(t), np.array(com))
 
 
-def policy_period_s(env) -> float:
-    """Simulated time of one env step [s] (the base env's control period x the policy period)."""
+def _robot_env(env):
+    """The ``VisoElasticBalanceEnv`` that steps the robot: the env itself, or the residual env's base env."""
     outer = env.unwrapped
-    if hasattr(outer, "inner"):  # the residual env: its wrapper holds the residual's period
-        return outer.inner.env.control_period * outer.inner.policy_period
-    return outer.control_period * outer.policy_period
+    return outer.inner.env if hasattr(outer, "inner") else outer
+
+
+def policy_period_s(env) -> float:
+    """Simulated time of one env step [s] (the control period x the agent's policy period)."""
+    outer = env.unwrapped
+    period = outer.inner.policy_period if hasattr(outer, "inner") else outer.policy_period  # residual: its own
+    return _robot_env(env).control_period * period
 
 
 def base_com(env) -> np.ndarray:
     """The true CoM of the env's robot after its reset [m]."""
-    base = env.unwrapped
-    core = base.inner.env.core if hasattr(base, "inner") else base.core
-    return np.asarray(core.simulator(0).terms.com, dtype=np.float64).copy()
+    return np.asarray(_robot_env(env).core.simulator(0).terms.com, dtype=np.float64).copy()
 
 
 def _outcome(info: dict[str, Any], reason: str) -> str:

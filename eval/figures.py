@@ -17,13 +17,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from eval.analysis import Point, pareto_optimal  # noqa: E402
-from eval.grid import AGENT_KIND, FIGURE6_CELLS, FIGURE8_CELL, RunSpec, agent_label  # noqa: E402
+from eval.grid import AGENT_KIND, CONTROLLER_LABELS, FIGURE6_CELLS, FIGURE8_CELL, RunSpec, agent_label  # noqa: E402
 from eval.runner import cache_path, read_run  # noqa: E402
 from viscobal_env.config import CONTROL_PERIOD  # noqa: E402
 from viscobal_env.costs import snap_from_jerk  # noqa: E402
 
 MARKERS = {"tsid-rigid": "s", "adm-ctrl": "o", "tsid-adm": "*", "tsid-flex-k": "v"}
-LABELS = {"tsid-rigid": "TSID-Rigid", "adm-ctrl": "Adm-Ctrl", "tsid-adm": "TSID-Adm", "tsid-flex-k": "TSID-Flex-K"}
 STATE_LIMITS = (4e-4, 0.07)  # [m] Figure 6 x axis
 SNAP_LIMITS = (7.0, 1.3e5)  # [m/s^4] Figure 6 y axis
 SNAP_CLIP = 1e5
@@ -77,7 +76,7 @@ def plot_pareto(points: list[Point], cell: str, ax) -> None:
 
 def _legend(fig, points: list[Point]) -> None:
     handles = [
-        plt.Line2D([], [], marker=m, linestyle="", color="gray", markeredgecolor="k", label=LABELS[c])
+        plt.Line2D([], [], marker=m, linestyle="", color="gray", markeredgecolor="k", label=CONTROLLER_LABELS[c])
         for c, m in MARKERS.items()
     ]
     algorithms = sorted({p.controller for p in points if p.kind == AGENT_KIND})

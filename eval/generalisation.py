@@ -74,7 +74,7 @@ import numpy as np
 from controllers.registry import CONTROLLERS, make_controller
 from eval.analysis import counts_as_stable
 from eval.episode import run_episode
-from eval.grid import CONTROLLER_ORDER, FIGURE6_CELLS, estimator_for
+from eval.grid import CONTROLLER_LABELS, CONTROLLER_ORDER, FIGURE6_CELLS, agent_label, estimator_for
 from eval.metrics import UNSTABLE_STATE_COST, score_run
 from eval.runner import atomic_write, process_pool, read_typed_csv
 from viscobal_env.errors import ConfigError
@@ -95,8 +95,6 @@ BEST_GAIN_INDEX = {"tsid-rigid": 1, "adm-ctrl": 0, "tsid-adm": 6, "tsid-flex-k":
 DEFAULT_SEEDS = 10  # noise seeds per noisy condition
 DURATION = 6.0  # [s]
 CONTROLLER, AGENT = "controller", "agent"
-LABELS = {"tsid-rigid": "TSID-Rigid", "adm-ctrl": "Adm-Ctrl", "tsid-adm": "TSID-Adm", "tsid-flex-k": "TSID-Flex-K"}
-ALGORITHM_LABELS = {"ppo": "PPO", "sac": "SAC", "residual-ppo": "residual PPO"}
 COLUMNS = (
     "policy_kind", "policy", "gain_index", "training_seed", "alpha_nominal", "alpha", "noisy", "seed",
     "outcome", "stable", "state_cost", "snap_cost", "reason", "duration", "com_z0",
@@ -416,9 +414,9 @@ def policy_label(key: tuple, rows: Sequence[dict] = ()) -> str:
     """A table label of a ``policy_key``: "TSID-Adm #6", "TSID-Adm #6, nominal 0.5 alpha", "PPO (3 seeds)"."""
     kind, name, index, factor = key
     if kind == CONTROLLER:
-        label = f"{LABELS.get(name, name)} #{index}"
+        label = f"{CONTROLLER_LABELS.get(name, name)} #{index}"
         return label if factor == 1.0 else f"{label}, nominal {factor:g} α"
-    label = ALGORITHM_LABELS.get(name, name)
+    label = agent_label(name)
     if index is not None:
         return f"{label} seed {index}"
     n_seeds = len({r["training_seed"] for r in rows if r["policy_kind"] == AGENT and r["policy"] == name})

@@ -163,6 +163,13 @@ def execute(spec: RunSpec | AgentSpec) -> dict:
     return {"row": row, "arrays": arrays}
 
 
+#: Display names of the controllers, in tables and figures.
+CONTROLLER_LABELS = {
+    "tsid-rigid": "TSID-Rigid",
+    "adm-ctrl": "Adm-Ctrl",
+    "tsid-adm": "TSID-Adm",
+    "tsid-flex-k": "TSID-Flex-K",
+}
 #: Display names of the trained agents' algorithms (``viscobal train ppo|sac|residual-ppo``).
 AGENT_LABELS = {"ppo": "PPO", "sac": "SAC", "residual-ppo": "Residual PPO"}
 

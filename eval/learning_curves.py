@@ -20,6 +20,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
+from eval.grid import agent_label  # noqa: E402
+
 PANELS = (
     ("mean_state_cost_m", "state cost [m]", True),
     ("mean_snap_cost_m_s4", "snap cost [m/s$^4$]", True),
@@ -106,7 +108,7 @@ def plot_shipped_learning_curves(out_dir: str | Path, agents: list[tuple[str, in
     for algorithm, dirs in sorted(by_algorithm.items()):
         title = ALGORITHM_TITLES.get(algorithm, algorithm)
         name = f"learning_curves_{algorithm.replace('-', '_')}.png"
-        label = algorithm if algorithm not in ALGORITHM_TITLES else title.split(" (")[0]
+        label = agent_label(algorithm)
         paths.append(
             plot_learning_curves(
                 {label: dirs}, Path(out_dir) / name, title=f"{title}: evaluation on the training distribution"

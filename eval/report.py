@@ -19,10 +19,16 @@ from eval.analysis import (
     pareto_optimal,
     stability_table,
 )
-from eval.grid import AGENT_KIND, CONTROLLER_KIND, CONTROLLER_ORDER, FIGURE6_CELLS, FIGURE8_CELL, agent_label
+from eval.grid import (
+    AGENT_KIND,
+    CONTROLLER_KIND,
+    CONTROLLER_LABELS,
+    CONTROLLER_ORDER,
+    FIGURE6_CELLS,
+    FIGURE8_CELL,
+    agent_label,
+)
 from eval.runner import atomic_write
-
-LABELS = {"tsid-rigid": "TSID-Rigid", "adm-ctrl": "Adm-Ctrl", "tsid-adm": "TSID-Adm", "tsid-flex-k": "TSID-Flex-K"}
 
 #: Deviations investigated so far (evidence in README and the tests named here).
 KNOWN_DEVIATIONS = [
@@ -51,7 +57,7 @@ def point_label(p: Point) -> str:
     """A point's name: "TSID-Adm #6" (controller, gain set) or "PPO seed 0" (agent, training seed)."""
     if p.kind == AGENT_KIND:
         return f"{agent_label(p.controller)} seed {p.gain_index}"
-    return f"{LABELS[p.controller]} #{p.gain_index}"
+    return f"{CONTROLLER_LABELS[p.controller]} #{p.gain_index}"
 
 
 def paper_sets(controller: str) -> int:
@@ -68,7 +74,7 @@ def _stability_rows(points: list[Point]) -> tuple[list[str], list[str]]:
     """
     table = stability_table(points)
     lines = [
-        "| cell | " + " | ".join(LABELS[c] for c in CONTROLLER_ORDER) + " |",
+        "| cell | " + " | ".join(CONTROLLER_LABELS[c] for c in CONTROLLER_ORDER) + " |",
         "|---|" + "---|" * len(CONTROLLER_ORDER),
     ]
     mismatches, compared, subsets = [], 0, 0
@@ -91,7 +97,9 @@ def _stability_rows(points: list[Point]) -> tuple[list[str], list[str]]:
                 ok = paper.agrees(entry["stable"])
                 text += f" · paper {paper.text} {'✓' if ok else '✗'}"
                 if not ok:
-                    mismatches.append(f"{cell} / {LABELS[ctrl]}: {entry['stable']} stable vs paper {paper.text}")
+                    mismatches.append(
+                        f"{cell} / {CONTROLLER_LABELS[ctrl]}: {entry['stable']} stable vs paper {paper.text}"
+                    )
             cells.append(text)
         lines.append(f"| {cell} | " + " | ".join(cells) + " |")
     summary = [f"- Stability count differs: {m}." for m in mismatches]
@@ -120,7 +128,7 @@ def _seed_rows(points: list[Point]) -> list[str]:
                 low, high = p.stable_interval
                 text = f"#{p.gain_index} {p.stable_seeds}/{p.seeds} [{low:.2f}, {high:.2f}]"
                 parts.append(f"**{text}**" if p.stable else text)
-            lines.append(f"| {cell} | {LABELS[ctrl]} | {' · '.join(parts)} |")
+            lines.append(f"| {cell} | {CONTROLLER_LABELS[ctrl]} | {' · '.join(parts)} |")
     return lines
 
 
@@ -142,7 +150,7 @@ def _figure8_lines(points: list[Point]) -> list[str]:
         better = sum(1 for v in pairs.values() if len(v) == 2 and v[FIGURE8_CELL] < v["soft-noisy"])
         total = sum(1 for v in pairs.values() if len(v) == 2)
         lines.append(
-            f"- {LABELS[ctrl]}: lower snap cost without Coulomb friction for {better} of {total} gain sets "
+            f"- {CONTROLLER_LABELS[ctrl]}: lower snap cost without Coulomb friction for {better} of {total} gain sets "
             "(paper: Coulomb friction causes most of their degradation)"
         )
     return lines
@@ -317,7 +325,7 @@ def write_report(
     ]
     if medium_noisy:
         counts = {c: sum(p.controller == c for p in medium_noisy) for c in CONTROLLER_ORDER}
-        text = ", ".join(f"{n} {LABELS[c]}" for c, n in counts.items() if n)
+        text = ", ".join(f"{n} {CONTROLLER_LABELS[c]}" for c, n in counts.items() if n)
         table = stability_table(points)
         full = all(e["sets"] == paper_sets(ctrl) for (cell, ctrl), e in table.items() if cell == "medium-noisy")
         note = "" if full else " (a front over a subset of the gain sets: not compared)"

@@ -29,8 +29,9 @@ env (``agents.sb3_vec_env.SB3VecEnv`` in a ``VecMonitor``: one compiled call ste
 robot i the single env reset with seed base + i, as ``DummyVecEnv``'s env i) and every other
 env id, or an entry with an ``env_wrapper``, on a ``DummyVecEnv``. Measured on this project's
 2-core machines with the shipped PPO settings (n_envs 8), rollout collection per env step:
-~76 us batched, ~110 us DummyVecEnv, ~420 us SubprocVecEnv (whose pipe round trip per step costs
-more than the env step it would parallelise); "batched", "dummy" and "subproc" force one.
+~70 us batched (``viscobal bench train``), ~110 us DummyVecEnv, ~420 us SubprocVecEnv (whose
+pipe round trip per step costs more than the env step it would parallelise); "batched",
+"dummy" and "subproc" force one.
 """
 
 from __future__ import annotations

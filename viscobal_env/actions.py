@@ -43,6 +43,10 @@ ACTION_MODES = ("torque", "torque_offset", "joint_targets")
 SMOOTHING = ("none", "lowpass", "rate")
 #: Joint-target range at a = +-1 (rhip [rad], rknee [m], lhip [rad], lknee [m]).
 DEFAULT_TARGET_RANGE = (0.2, 0.05, 0.2, 0.05)
+#: Defaults of the other action settings (``ActionMap`` and the env's arguments of the same meaning).
+DEFAULT_ACTION_SCALE = 0.1  # share of the torque limits
+DEFAULT_SMOOTHING_HZ = 20.0  # [Hz]
+DEFAULT_RATE_LIMIT = 20.0  # [1/s]
 JOINT_PD_KP_SCALE = 1.0e4  # [1/s^2] K_p = scale diag(M0)_j
 JOINT_PD_KD_SCALE = 200.0  # [1/s] K_d = scale diag(M0)_j
 
@@ -113,11 +117,11 @@ class ActionMap:
         self,
         mode: str = "torque",
         *,
-        action_scale: float = 0.1,
+        action_scale: float = DEFAULT_ACTION_SCALE,
         target_range=DEFAULT_TARGET_RANGE,
         smoothing: str = "none",
-        smoothing_hz: float = 20.0,
-        rate_limit: float = 20.0,
+        smoothing_hz: float = DEFAULT_SMOOTHING_HZ,
+        rate_limit: float = DEFAULT_RATE_LIMIT,
         dt: float = 1e-3,
     ) -> None:
         self.mode = validation.choice("action_mode", mode, ACTION_MODES)

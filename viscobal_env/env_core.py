@@ -28,7 +28,15 @@ import numpy as np
 from viscobal_env import env_kernels as ek
 from viscobal_env import kernels as k
 from viscobal_env import validation
-from viscobal_env.actions import ACTION_STATE_SIZE, DEFAULT_TARGET_RANGE, ActionMap, reset_action_state
+from viscobal_env.actions import (
+    ACTION_STATE_SIZE,
+    DEFAULT_ACTION_SCALE,
+    DEFAULT_RATE_LIMIT,
+    DEFAULT_SMOOTHING_HZ,
+    DEFAULT_TARGET_RANGE,
+    ActionMap,
+    reset_action_state,
+)
 from viscobal_env.config import CONTROL_PERIOD, SimConfig
 from viscobal_env.falls import FallCriteria
 from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
@@ -124,11 +132,11 @@ class RobotBatch:
         reward_weights: Mapping[str, float] | None = None,
         reward_widths: Mapping[str, float] | None = None,
         action_mode: str = "torque",
-        action_scale: float = 0.1,
+        action_scale: float = DEFAULT_ACTION_SCALE,
         target_range=DEFAULT_TARGET_RANGE,
         action_smoothing: str = "none",
-        smoothing_hz: float = 20.0,
-        rate_limit: float = 20.0,
+        smoothing_hz: float = DEFAULT_SMOOTHING_HZ,
+        rate_limit: float = DEFAULT_RATE_LIMIT,
         policy_period: int = 1,
         episode_duration: float = 6.0,
         **randomization,
