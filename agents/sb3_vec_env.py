@@ -138,6 +138,8 @@ class SB3VecEnv(VecEnv):
         """One step of every robot; same-step autoreset with SB3's info keys (module docstring)."""
         obs, rewards, terminated, truncated, infos = self.venv.step(self._actions)
         dones = terminated | truncated
+        if not infos:  # step_info="ends" and no episode ended: the common step of a training run
+            return obs, rewards.astype(np.float32), dones, [{"TimeLimit.truncated": False} for _ in self._rows]
         out = unbatch_infos(infos, self._rows, self.info_keys)
         if dones.any():
             ended = [int(i) for i in np.flatnonzero(dones)]

@@ -63,6 +63,21 @@ MAX_ENVS = MAX_SEGMENTS = 2**16 - 1
 RESUME_SETTINGS = ("env_kwargs", "n_envs", "hyperparams_file", "params")
 
 
+def configure_torch(threads: int) -> None:
+    """A training process's torch settings: ``threads`` intra-op threads, no argument checks in distributions.
+
+    SB3 builds a ``torch.distributions.Normal`` from its own network's outputs at every policy
+    call and scores its own samples; torch's default argument validation re-checks both each
+    time (a few tensor reductions and a device sync), which cost ~7 us per env step of PPO's
+    rollout at n_envs = 8 with our 256x256 networks (``viscobal bench train``). Turning it off
+    changes no number: it only raises errors on invalid arguments.
+    """
+    import torch
+
+    torch.set_num_threads(threads)
+    torch.distributions.Distribution.set_default_validate_args(False)
+
+
 def env_seed_base(seed: int, segment: int) -> int:
     """Reset seed of training env 0 of ``segment`` of run ``seed`` (env i adds i)."""
     return seed * 2**32 + segment * 2**16
@@ -431,11 +446,9 @@ def train_run(plan: Plan) -> dict[str, Any]:
     Raises:
         KeyboardInterrupt: after saving a checkpoint and the card (status "interrupted").
     """
-    import torch
-
     from train.callbacks import CostEvalCallback, RunCheckpointCallback, checkpoint_steps
 
-    torch.set_num_threads(plan.config.torch_threads)
+    configure_torch(plan.config.torch_threads)
     run_dir = plan.config.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

@@ -2,7 +2,7 @@
 
 Every line uses the shipped PPO settings of ``VisoElasticBalance-v0`` (``train/hyperparams/
 ppo.yml``: VecNormalize, 256 steps per env per rollout, 10 epochs of 256-sample minibatches,
-256x256 MLPs, torch on one thread) with n_envs = 8 on the env's default settings (one 1 ms
+256x256 MLPs, torch as ``viscobal train`` sets it: one thread, no distribution argument checks) with n_envs = 8 on the env's default settings (one 1 ms
 control step per env step), so the Hopper-v5 lines differ from ours only by the env and its
 vectorisation: ours run on the batched env as ``viscobal train`` does (``SB3VecEnv`` with
 ``step_info="ends"`` in a ``VecMonitor``), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
@@ -97,13 +97,13 @@ def _make_hopper():
 
 def _ppo(make_vec_env: Callable):
     """PPO with the shipped settings on the 8 envs of ``make_vec_env()``, warmed up by one learn()."""
-    import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
     from train.hyperparameters import ALGORITHMS, load_hyperparams
+    from train.run import configure_torch
 
-    torch.set_num_threads(1)
+    configure_torch(1)
     hp = load_hyperparams(ALGORITHMS["ppo"])
     venv = make_vec_env()
     if hp.normalize is not None:

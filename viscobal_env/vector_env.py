@@ -300,8 +300,9 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
                 )
             gave_up = live & nan_rows
             stepped = live & ~gave_up
-        for i in np.flatnonzero(resetting):  # NEXT_STEP: their actions are ignored
-            self._reset_robot(int(i), None)
+        if resetting is not self._none:
+            for i in np.flatnonzero(resetting):  # NEXT_STEP: their actions are ignored
+                self._reset_robot(int(i), None)
         if stepped is core.all_robots or stepped.any():
             core.run(stepped)
         out = core.out

@@ -262,9 +262,9 @@ def _wait_any(running: dict) -> subprocess.Popen:
 
 def run(args: argparse.Namespace) -> int:
     """Plan every seed's run (all checks), then train them."""
-    import torch
+    from train.run import configure_torch
 
-    torch.set_num_threads(args.torch_threads)
+    configure_torch(args.torch_threads)
     plans = _plans(args)
     if args.jobs > 1 and len(plans) > 1:
         return _run_parallel(plans, args.jobs)
