@@ -2,10 +2,11 @@
 
 Every line uses the shipped PPO settings of ``VisoElasticBalance-v0`` (``train/hyperparams/
 ppo.yml``: VecNormalize, 256 steps per env per rollout, 10 epochs of 256-sample minibatches,
-256x256 MLPs, torch as ``viscobal train`` sets it: one thread, no distribution argument checks) with n_envs = 8 on the env's default settings (one 1 ms
-control step per env step), so the Hopper-v5 lines differ from ours only by the env and its
-vectorisation: ours run on the batched env as ``viscobal train`` does (``SB3VecEnv`` with
-``step_info="ends"`` in a ``VecMonitor``), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
+256x256 MLPs; torch as ``viscobal train`` sets it: one thread, no distribution argument
+checks) with n_envs = 8 on the env's default settings (one 1 ms control step per env step), so
+the Hopper-v5 lines differ from ours only by the env and its vectorisation: ours run on the
+batched env as ``viscobal train`` does (``SB3VecEnv`` with ``step_info="ends"`` in a
+``VecMonitor``), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
 times ``model.collect_rollouts`` over one rollout (8 x 256 env steps, policy forward included,
 no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one rollout (collection plus
 the PPO update). Each run is one rollout, divided by its env steps; the model is warmed up by
