@@ -158,6 +158,12 @@ class ControllerPolicy:
         self._steps[i] += 1
         return self._controllers[i].compute(meas)
 
+    def com_error(self, i: int = 0) -> float:
+        """|c_hat - c*| [m] of sub-env i: its controller's estimated CoM at the latest step from its reference."""
+        ctrl = self._controllers[i]
+        error = ctrl.estimator.latest.com - ctrl.com_ref
+        return math.hypot(error[0], error[1])
+
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """SB3's ``predict``: actions in [-1, 1] for a single or batched observation.
 

@@ -19,6 +19,19 @@ persistent random residual at all: 0.1 % (0.3 N m, 1.5 N) made every gain set fa
 residual has to learn a stabilising correction from the start. Rewards are summed over the
 period.
 
+**Gate** (``gate_com_error=(e_on, e_full)`` [m], default None: no gate). TSID-Adm cannot share
+its authority in its nominal regime: a constant hip torque of 0.05 % of the limit (0.15 N m)
+topples it on stiff ground (alpha = 1) within 0.4 s, 1 % does on medium ground (alpha = 0.03),
+and a random held residual of 0.1 % (std 0.02 at scale 0.05) raised its state cost on medium
+ground from 2.8 to 4.2 mm (``docs/residual.md``). With a gate the residual's authority is
+
+    g = clip((|c_hat - c*| - e_on) / (e_full - e_on), 0, 1),   action_env = clip(a_base + g scale r, -1, 1)
+
+with |c_hat - c*| the base controller's own estimated CoM error at that millisecond: 0 while the
+base holds the CoM within e_on (the torques are then the base's, bit for bit), the full
+residual from e_full on, a linear ramp between. ``info["residual_gate"]`` is the mean g over
+the step's period and ``info["residual_gate_max"]`` the episode's largest g so far.
+
 The base gain set follows the ground (``BASE_GAIN_SCHEDULE``, on the nominal stiffness of the
 episode): TSID-Adm set 2 (w_u = 1e-8) on soft ground (alpha < 0.03), set 4 (1e-10) on medium
 ground (alpha < 0.3) and set 5 (1e-11) on stiffer ground: in the reproduction of the paper's
@@ -48,7 +61,7 @@ from viscobal_env.actions import ActionMap
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
 from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.errors import ConfigError
-from viscobal_env.validation import integer, is_real, mapping
+from viscobal_env.validation import integer, is_real, mapping, real_range
 
 #: TSID-Adm's gain set by ground: (alpha upper bound, gain index), see the module docstring.
 BASE_GAIN_SCHEDULE = ((0.03, 2), (0.3, 4), (100.0, 5))
@@ -58,6 +71,14 @@ DEFAULT_BASE = {"controller": "tsid-adm", "gain_index": BASE_GAIN_SCHEDULE, "est
 BASE_ESTIMATORS = ("by-noise", "kinematic", "ekf")
 #: Env options the residual env sets itself (the base controller needs raw torques every 1 ms).
 OWNED_ENV_OPTIONS = ("action_mode", "action_scale", "target_range", "action_smoothing", "policy_period")
+
+
+def _check_gate(gate) -> tuple[float, float]:
+    """``gate_com_error`` as (e_on, e_full) [m] with 0 <= e_on < e_full <= 1, or ``ConfigError``."""
+    e_on, e_full = real_range("gate_com_error", gate, "[m] (base CoM error: gate closed, fully open)", 0.0, 1.0)
+    if not e_on < e_full:
+        raise ConfigError(f"gate_com_error must have e_on < e_full [m], got {gate!r}")
+    return e_on, e_full
 
 
 class ResidualControllerWrapper(gym.Wrapper):
@@ -71,6 +92,8 @@ class ResidualControllerWrapper(gym.Wrapper):
         residual_scale: the residual's share of the torque limits, in (0, 1].
         policy_period: control steps of 1 ms per residual action, in [1, 1000].
         smoothing_hz: cut-off of the residual's 1 kHz low-pass [Hz], or None for none.
+        gate_com_error: (e_on, e_full) [m], 0 <= e_on < e_full <= 1, the gate on the base's
+            estimated CoM error (module docstring), or None (the residual always acts).
     """
 
     def __init__(
@@ -80,6 +103,7 @@ class ResidualControllerWrapper(gym.Wrapper):
         residual_scale: float = 0.01,
         policy_period: int = 10,
         smoothing_hz: float | None = 10.0,
+        gate_com_error: tuple[float, float] | None = None,
     ):
         super().__init__(env)
         config = {**DEFAULT_BASE, **mapping("base_controller", base_controller, DEFAULT_BASE)}
@@ -107,6 +131,8 @@ class ResidualControllerWrapper(gym.Wrapper):
             dt=CONTROL_PERIOD,
         )
         self.smoothing_hz = smoothing_hz
+        self.gate_com_error = None if gate_com_error is None else _check_gate(gate_com_error)
+        self._gate_max = 0.0
         self._obs = None
 
     def reset(self, **kwargs):
@@ -117,14 +143,25 @@ class ResidualControllerWrapper(gym.Wrapper):
         self._obs = obs
         self._first = True
         self._smoother.reset(np.zeros(4), np.zeros(4), np.zeros(4))
+        self._gate_max = 0.0
         info = {
             **info,
             "base_controller": {**self.base_config, "episode_estimator": self.base.estimator},
             "residual_scale": self.residual_scale,
             "policy_period": self.policy_period,
             "smoothing_hz": self.smoothing_hz,
+            "gate_com_error": None if self.gate_com_error is None else list(self.gate_com_error),
         }
         return obs, info
+
+    def _gate(self) -> float:
+        """The residual's authority g in [0, 1] at this millisecond (module docstring)."""
+        if self.gate_com_error is None:
+            return 1.0
+        if self.base.failures[0] is not None:
+            return 0.0
+        e_on, e_full = self.gate_com_error
+        return min(max((self.base.com_error() - e_on) / (e_full - e_on), 0.0), 1.0)
 
     def step(self, action):
         """Hold the residual for ``policy_period`` ms on top of the base; rewards summed."""
@@ -133,12 +170,18 @@ class ResidualControllerWrapper(gym.Wrapper):
             raise ValueError(f"action must be finite (4 residual torques in [-1, 1]), got {action.tolist()}")
         sums: dict[str, float] = {}
         total_reward = 0.0
+        gate_sum = gate_peak = 0.0
+        steps = 0
         for _ in range(self.policy_period):
             base, _ = self.base.predict(self._obs, episode_start=np.array([self._first]))
             self._first = False
             residual = self._smoother.command(action, None, None)
+            gate = self._gate()
+            gate_sum += gate
+            gate_peak = max(gate_peak, gate)
+            steps += 1
             # a failed base controller returns all-NaN, which the env takes as its give-up signal
-            total = np.clip(base + self.residual_scale * np.clip(residual, -1.0, 1.0), -1.0, 1.0)
+            total = np.clip(base + (gate * self.residual_scale) * np.clip(residual, -1.0, 1.0), -1.0, 1.0)
             obs, reward, terminated, truncated, info = self.env.step(total)
             self._obs = obs
             total_reward += reward
@@ -147,7 +190,15 @@ class ResidualControllerWrapper(gym.Wrapper):
                     sums[key] = sums.get(key, 0.0) + value
             if terminated or truncated:
                 break
-        info = {**info, **sums, "base_action": base, "residual_clipped": bool(np.any(np.abs(action) > 1.0))}
+        self._gate_max = max(self._gate_max, gate_peak)
+        info = {
+            **info,
+            **sums,
+            "base_action": base,
+            "residual_clipped": bool(np.any(np.abs(action) > 1.0)),
+            "residual_gate": gate_sum / steps,
+            "residual_gate_max": self._gate_max,
+        }
         failure = self.base.failures[0]
         if failure is not None:
             info["termination_reason"] = f"controller-failed: base controller {failure}"
@@ -159,8 +210,8 @@ class VisoElasticBalanceResidualEnv(gym.Env):
 
     A plain ``gym.Env`` that owns the wrapped env (so that it is its own ``unwrapped``, as
     Gymnasium's checker expects of a registered env). Keyword arguments: ``base_controller``,
-    ``residual_scale``, ``policy_period``, ``smoothing_hz`` (see the wrapper) and every
-    ``VisoElasticBalanceEnv`` argument except ``OWNED_ENV_OPTIONS``.
+    ``residual_scale``, ``policy_period``, ``smoothing_hz``, ``gate_com_error`` (see the wrapper)
+    and every ``VisoElasticBalanceEnv`` argument except ``OWNED_ENV_OPTIONS``.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -171,6 +222,7 @@ class VisoElasticBalanceResidualEnv(gym.Env):
         residual_scale: float = 0.01,
         policy_period: int = 10,
         smoothing_hz: float | None = 10.0,
+        gate_com_error: tuple[float, float] | None = None,
         **env_kwargs,
     ):
         owned = sorted(set(env_kwargs) & set(OWNED_ENV_OPTIONS))
@@ -180,8 +232,9 @@ class VisoElasticBalanceResidualEnv(gym.Env):
                 f"got {owned}: use residual_scale, policy_period and smoothing_hz instead"
             )
         self.inner = ResidualControllerWrapper(
-            VisoElasticBalanceEnv(**env_kwargs), base_controller, residual_scale, policy_period, smoothing_hz
-        )
+            VisoElasticBalanceEnv(**env_kwargs), base_controller, residual_scale, policy_period, smoothing_hz,
+            gate_com_error,
+        )  # fmt: skip
         base = self.inner.env
         self.action_space = base.action_space
         self.observation_space = base.observation_space
