@@ -204,6 +204,51 @@ def test_residual_env_adds_the_scaled_residual_and_records_its_base():
         gym.make("VisoElasticBalanceResidual-v0", base_controller={"gains": 1})
 
 
+def test_a_closed_residual_gate_leaves_the_base_torques_bit_for_bit():
+    """gate_com_error: while the base's estimated CoM error is below e_on, any residual is ignored."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    rng = np.random.default_rng(0)
+    base = VisoElasticBalanceResidualEnv(residual_scale=0.05)
+    gated = VisoElasticBalanceResidualEnv(residual_scale=0.05, gate_com_error=(0.035, 0.07))
+    obs_b, _ = base.reset(seed=3, options={"scenario": "medium"})
+    obs_g, info = gated.reset(seed=3, options={"scenario": "medium"})
+    assert info["gate_com_error"] == [0.035, 0.07]
+    for _ in range(100):  # 1 s
+        obs_b, reward_b, *_ = base.step(np.zeros(4, dtype=np.float32))
+        obs_g, reward_g, _, _, info = gated.step(rng.uniform(-1.0, 1.0, 4).astype(np.float32))
+        assert np.array_equal(obs_b, obs_g) and reward_b == reward_g
+    assert info["residual_gate"] == 0.0 and info["residual_gate_max"] == 0.0
+
+
+def test_an_open_residual_gate_passes_the_residual():
+    """A gate open from 0 to 1 mm of CoM error: the residual acts once the base's error passes 1 mm."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    envs = [VisoElasticBalanceResidualEnv(residual_scale=0.05, gate_com_error=(0.0, 0.001)) for _ in range(2)]
+    for env in envs:
+        env.reset(seed=3, options={"scenario": "soft"})
+    gates = []
+    for _ in range(20):  # 0.2 s
+        obs_0, _, _, _, info_0 = envs[0].step(np.zeros(4, dtype=np.float32))
+        obs_1, _, ended, _, info_1 = envs[1].step(np.full(4, 0.1, dtype=np.float32))
+        assert not ended
+        gates.append(info_1["residual_gate"])
+    assert gates[0] < 1.0 and max(gates) == 1.0  # opens as the CoM error grows past 1 mm
+    assert info_1["residual_gate_max"] == 1.0
+    assert not np.array_equal(obs_0, obs_1)
+
+
+@pytest.mark.parametrize(
+    "gate", [(0.05, 0.01), (0.05, 0.05), (-0.01, 0.02), (0.0, 2.0), "0.1", (0.1,), (0.0, float("nan"))]
+)
+def test_bad_residual_gates_are_rejected_with_their_name(gate):
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    with pytest.raises(ValueError, match=r"gate_com_error must .*\[m\].*got"):
+        VisoElasticBalanceResidualEnv(gate_com_error=gate)
+
+
 def test_rendered_frame_is_a_real_image(tmp_path):
     env = gym.make("VisoElasticBalance-v0", render_mode="rgb_array")
     env.reset(seed=0, options={"scenario": "soft"})

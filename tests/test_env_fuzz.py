@@ -201,7 +201,7 @@ def test_hostile_residual_arguments():
     pool = [*HOSTILE, {"controller": "tsid-rigid"}, {"gain_index": 9}, {"controller": "pd"}, {"estimator": "x"}]
     outcomes = {"accepted": 0, "rejected": 0}
     for _ in range(60):
-        kwargs = {_draw(rng, ["base_controller", "residual_scale"]): _draw(rng, pool)}
+        kwargs = {_draw(rng, ["base_controller", "residual_scale", "gate_com_error"]): _draw(rng, pool)}
         try:
             env = VisoElasticBalanceResidualEnv(**kwargs)
         except Exception as exc:  # noqa: BLE001 - the type is what is checked
