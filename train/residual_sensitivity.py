@@ -1,0 +1,219 @@
+"""How much residual TSID-Adm tolerates, and how far its CoM error goes: the measurements behind the gate.
+
+    python -m train.residual_sensitivity docs/residual.md
+
+runs three experiments on ``VisoElasticBalanceResidual-v0`` (TSID-Adm with the residual env's
+ground-scheduled gain sets) and writes their tables as Markdown:
+
+1. **Constant offsets**: a residual held at +-m of one joint's torque limit for a whole 6 s
+   episode (the study's initial push, no other disturbance), on five grounds, noiseless and
+   with the published noise and 30 Hz torque filter; falls out of the 8 joint-sign cases.
+2. **Random held residuals**: a residual drawn N(0, std^2) per joint every 10 ms at
+   ``residual_scale`` 0.05 (the residual env's hold and 10 Hz filter), against the base alone
+   (std 0): state and snap cost of one episode each.
+3. **The base's CoM error on the training distribution** (ppo.yml's residual entry, without the
+   gate): per episode the largest estimated CoM error |c_hat - c*| and, for falls, that error
+   0.5, 0.3 and 0.1 s before the fall.
+
+Deterministic (fixed reset seeds); ~5 min on one core.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ALPHAS = (0.01, 0.03, 0.1, 0.3, 1.0)
+OFFSETS = (0.0005, 0.002, 0.01)  # share of the joint's torque limit
+STDS = (0.0, 0.02, 0.14)  # residual std, in units of the residual range
+JOINTS = ("right hip", "right knee", "left hip", "left knee")
+SEED = 1
+N_DISTRIBUTION_EPISODES = 60
+DISTRIBUTION_SEEDS = 500  # first reset seed of experiment 3
+
+
+def _episode(env, policy, options=None, seed=SEED) -> dict:
+    """Run one episode with ``policy(step) -> residual``; its fall, length [s] and costs."""
+    env.reset(seed=seed, options=options)
+    errors = []
+    steps = 0
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = env.step(policy(steps))
+        errors.append(env.inner.base.com_error())
+        steps += 1
+    return {
+        "fell": bool(terminated),
+        "duration_s": steps * env.inner.policy_period * 1e-3,
+        "state_cost_m": info["episode_state_cost"],
+        "snap_cost_m_s4": info["episode_snap_cost"],
+        "com_errors_m": np.array(errors),
+    }
+
+
+def _ground(alpha: float, noise: bool) -> dict:
+    return {"stiffness": alpha, "noise": noise, "torque_filter": noise, "push": None}
+
+
+def constant_offsets() -> list[dict]:
+    """Experiment 1: one row per (alpha, noise, magnitude) with the falls of the 8 joint-sign cases."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    env = VisoElasticBalanceResidualEnv(residual_scale=1.0)
+    rows = []
+    for alpha in ALPHAS:
+        for noise in (False, True):
+            for magnitude in OFFSETS:
+                falls = []
+                for joint in range(4):
+                    for sign in (1.0, -1.0):
+                        action = np.zeros(4, dtype=np.float32)
+                        action[joint] = sign * magnitude
+                        run = _episode(env, lambda _, a=action: a, _ground(alpha, noise))
+                        if run["fell"]:
+                            falls.append((JOINTS[joint], sign, run["duration_s"]))
+                rows.append({"alpha": alpha, "noise": noise, "magnitude": magnitude, "falls": falls})
+    return rows
+
+
+def random_residuals() -> list[dict]:
+    """Experiment 2: one row per (alpha, noise, std), the base alone at std 0."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    env = VisoElasticBalanceResidualEnv(residual_scale=0.05)
+    rows = []
+    for alpha in ALPHAS:
+        for noise in (False, True):
+            for std in STDS:
+                rng = np.random.default_rng(SEED)
+                run = _episode(
+                    env, lambda _, r=rng, s=std: (s * r.standard_normal(4)).astype(np.float32), _ground(alpha, noise)
+                )
+                rows.append(
+                    {
+                        "alpha": alpha,
+                        "noise": noise,
+                        "std": std,
+                        **{k: v for k, v in run.items() if k != "com_errors_m"},
+                    }
+                )
+    return rows
+
+
+def base_com_errors(env_kwargs: dict) -> list[dict]:
+    """Experiment 3: TSID-Adm alone on ``env_kwargs``'s distribution (gate removed)."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    kwargs = {k: v for k, v in env_kwargs.items() if k != "gate_com_error"}
+    env = VisoElasticBalanceResidualEnv(**kwargs)
+    zero = np.zeros(4, dtype=np.float32)
+    rows = []
+    for seed in range(DISTRIBUTION_SEEDS, DISTRIBUTION_SEEDS + N_DISTRIBUTION_EPISODES):
+        run = _episode(env, lambda _: zero, None, seed)
+        e = run["com_errors_m"]
+        factors = env.inner.env.unwrapped.factors
+        before = [float(e[max(0, len(e) - k)]) for k in (50, 30, 10)] if run["fell"] else None
+        rows.append({
+            "seed": seed, "alpha": factors.stiffness, "noise": factors.noise, "coulomb": factors.coulomb,
+            "push": factors.push is not None, "fell": run["fell"], "duration_s": run["duration_s"],
+            "max_error_m": float(e.max()), "error_before_fall_m": before,
+        })  # fmt: skip
+    return rows
+
+
+def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict]) -> str:
+    """The three tables (module docstring) as a Markdown document."""
+    lines = [
+        "# How much residual TSID-Adm tolerates",
+        "",
+        "Generated by `python -m train.residual_sensitivity docs/residual.md` (deterministic; the",
+        "experiments are described in that module). They set the residual env's gate",
+        "(`gate_com_error`, `agents/residual.py`) and the shipped gated residual's thresholds.",
+        "",
+        "## 1. Constant residual offsets",
+        "",
+        "Falls out of 8 episodes (4 joints x 2 signs) with a residual held at the given share of",
+        "the joint's torque limit (hips 300 N m, knees 1500 N) for 6 s; \\* marks the grounds where",
+        "the base alone falls (std 0 in table 2).",
+        "",
+        "| alpha | noise | " + " | ".join(f"{100 * m:g} %" for m in OFFSETS) + " |",
+        "|---|---|" + "---|" * len(OFFSETS),
+    ]
+    base = {(r["alpha"], r["noise"]): r for r in randoms if r["std"] == 0.0}
+    for alpha in ALPHAS:
+        for noise in (False, True):
+            cells = []
+            for m in OFFSETS:
+                row = next(r for r in offsets if r["alpha"] == alpha and r["noise"] == noise and r["magnitude"] == m)
+                falls = row["falls"]
+                text = f"{len(falls)}/8"
+                if falls:
+                    joints = sorted({name.split()[1] for name, _, _ in falls})
+                    text += f" ({', '.join(joints)}; first at {min(t for _, _, t in falls):.2f} s)"
+                cells.append(text)
+            star = "\\*" if base[(alpha, noise)]["fell"] else ""
+            lines.append(f"| {alpha:g} | {'yes' if noise else 'no'}{star} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## 2. Random held residuals",
+        "",
+        "A residual drawn N(0, std^2) per joint every 10 ms, held and low-passed at 10 Hz, at",
+        "`residual_scale` 0.05 (std 0.02 = 0.1 % of the torque limits); std 0 is the base alone.",
+        "State cost [mm] / snap cost [m/s^4], F = fell.",
+        "",
+        "| alpha | noise | " + " | ".join(f"std {s:g}" for s in STDS) + " |",
+        "|---|---|" + "---|" * len(STDS),
+    ]
+    for alpha in ALPHAS:
+        for noise in (False, True):
+            cells = []
+            for s in STDS:
+                r = next(x for x in randoms if x["alpha"] == alpha and x["noise"] == noise and x["std"] == s)
+                fell = f" F at {r['duration_s']:.2f} s" if r["fell"] else ""
+                cells.append(f"{1e3 * r['state_cost_m']:.2f} / {r['snap_cost_m_s4']:.0f}{fell}")
+            lines.append(f"| {alpha:g} | {'yes' if noise else 'no'} | " + " | ".join(cells) + " |")
+    stood = [r for r in errors if not r["fell"]]
+    fell = [r for r in errors if r["fell"]]
+    peaks = np.array([r["max_error_m"] for r in stood])
+    lines += [
+        "",
+        "## 3. TSID-Adm's estimated CoM error on the training distribution",
+        "",
+        f"{len(errors)} episodes (reset seeds {DISTRIBUTION_SEEDS}-{DISTRIBUTION_SEEDS + len(errors) - 1}) of the",
+        "residual entry's distribution in `train/hyperparams/ppo.yml`, the base alone:",
+        f"it stood in {len(stood)} and fell in {len(fell)}.",
+        "",
+        f"- Stood: the largest |c_hat - c*| of an episode was {1e3 * np.median(peaks):.1f} mm (median),",
+        f"  {1e3 * np.percentile(peaks, 90):.1f} mm (90th percentile), {1e3 * peaks.max():.1f} mm (largest).",
+        "- Fell: |c_hat - c*| 0.5, 0.3 and 0.1 s before the fall:",
+        "",
+        "| seed | alpha | noise | Coulomb | push | fell at [s] | 0.5 s before [mm] | 0.3 s | 0.1 s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in fell:
+        e = [f"{1e3 * x:.1f}" for x in r["error_before_fall_m"]]
+        lines.append(
+            f"| {r['seed']} | {r['alpha']:.3f} | {'yes' if r['noise'] else 'no'} | {r['coulomb']} | "
+            f"{'yes' if r['push'] else 'no'} | {r['duration_s']:.2f} | " + " | ".join(e) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str]) -> int:
+    """``python -m train.residual_sensitivity OUT.md``."""
+    if len(argv) != 1:
+        print("usage: python -m train.residual_sensitivity OUT.md", file=sys.stderr)
+        return 2
+    from train.hyperparameters import ALGORITHMS, load_hyperparams
+
+    env_kwargs = load_hyperparams(ALGORITHMS["residual-ppo"]).env_kwargs
+    text = markdown(constant_offsets(), random_residuals(), base_com_errors(env_kwargs))
+    Path(argv[0]).write_text(text)
+    print(f"wrote {argv[0]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
