@@ -58,7 +58,8 @@ def run_episodes(policy, env, seeds) -> list[dict[str, Any]]:
     Returns:
         one dict per episode: seed, return (sum of raw rewards), length [steps], terminated
         (ended before the time limit), reason (the env's ``termination_reason``), state_cost_m,
-        snap_cost_m_s4 (from the last step's info; None if the env does not report them).
+        snap_cost_m_s4 (from the last step's info; None if the env does not report them),
+        residual_gate_max (the residual env's largest gate opening of the episode, else None).
     """
     out = []
     for seed in seeds:
@@ -79,6 +80,7 @@ def run_episodes(policy, env, seeds) -> list[dict[str, Any]]:
                 "reason": str(info.get("termination_reason", "")),
                 "state_cost_m": _finite_or_none(info.get("episode_state_cost", math.nan)),
                 "snap_cost_m_s4": _finite_or_none(info.get("episode_snap_cost", math.nan)),
+                "residual_gate_max": info.get("residual_gate_max"),  # the residual env's gate, else None
             }
         )
     return out

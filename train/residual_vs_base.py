@@ -7,8 +7,10 @@ episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a training or
 episode) once with a zero residual -- the base controller alone -- and once per agent, and prints
 per policy: the fall rate, the mean return, the mean state cost of the episodes that stood, the
 median snap cost, and per agent the episodes where it fell while the base stood (and the
-reverse) and those where its return is lower. This is the check behind "never worse than its
-base" in README.md.
+reverse), those where its return is lower, those where its gate opened (a gated residual:
+elsewhere it is the base bit for bit), and, over the episodes both stood, how many have a higher
+state or snap cost and the largest ratio of each to the base's. This is the check behind
+"never worse than its base" in README.md.
 """
 
 from __future__ import annotations
@@ -57,11 +59,22 @@ def compare(run_dirs: list[str | Path], n_episodes: int) -> dict:
     for run_dir, agent in zip(run_dirs, agents, strict=True):
         mine = run_episodes(agent, env, seeds)
         pairs = list(zip(base, mine, strict=True))
+        both = [(b, m) for b, m in pairs if not (b["terminated"] or m["terminated"])]
         out[str(run_dir)] = {
             **summary(mine),
             "falls_where_base_stood": sum(m["terminated"] and not b["terminated"] for b, m in pairs),
             "stands_where_base_fell": sum(b["terminated"] and not m["terminated"] for b, m in pairs),
             "episodes_with_lower_return": sum(m["return"] < b["return"] for b, m in pairs),
+            "episodes_the_gate_opened": sum((m["residual_gate_max"] or 0.0) > 0.0 for m in mine),
+            "both_stood": len(both),
+            "higher_state_cost_where_both_stood": sum(m["state_cost_m"] > b["state_cost_m"] for b, m in both),
+            "higher_snap_cost_where_both_stood": sum(m["snap_cost_m_s4"] > b["snap_cost_m_s4"] for b, m in both),
+            "largest_state_cost_ratio_where_both_stood": max(
+                (m["state_cost_m"] / b["state_cost_m"] for b, m in both), default=float("nan")
+            ),
+            "largest_snap_cost_ratio_where_both_stood": max(
+                (m["snap_cost_m_s4"] / b["snap_cost_m_s4"] for b, m in both), default=float("nan")
+            ),
         }
     return out
 
