@@ -239,3 +239,18 @@ def test_coarse_substep_warns():
 def test_report_layout_is_consistent():
     assert k.REPORT_SIZE == k.R_SUBSTEPS + 1
     assert k.X_SCRATCH + 85 == k.STATE_SIZE
+
+
+def test_the_study_initial_velocity_is_the_same_on_every_ground():
+    """The contact Jacobian does not read the base height, the one coordinate alpha changes:
+    the null-space projection of the start velocity is the same bits on every ground, so the
+    env computes it once (``study_initial_velocity``)."""
+    from viscobal_env.model import BipedModel
+    from viscobal_env.sim import study_initial_configuration, study_initial_state, study_initial_velocity
+
+    model = BipedModel()
+    v_once = study_initial_velocity(model, study_initial_configuration(model, SimConfig(stiffness_multiplier=1.0)))
+    for alpha in np.geomspace(1e-3, 3.0, 40):
+        q, v = study_initial_state(model, SimConfig(stiffness_multiplier=float(alpha)))
+        assert np.array_equal(v, v_once), alpha
+        assert np.array_equal(q, study_initial_configuration(model, SimConfig(stiffness_multiplier=float(alpha))))

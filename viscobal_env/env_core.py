@@ -45,7 +45,7 @@ from viscobal_env.randomization import EpisodeFactors, Randomization
 from viscobal_env.rewards import Reward
 from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ
 from viscobal_env.sensors import NoiseParams
-from viscobal_env.sim import Simulator, divergence_text, study_initial_state
+from viscobal_env.sim import Simulator, divergence_text, study_initial_configuration, study_initial_velocity
 
 OBS_LOW64 = OBS_LOW.astype(np.float64)
 OBS_HIGH64 = OBS_HIGH.astype(np.float64)
@@ -178,6 +178,7 @@ class RobotBatch:
         self.factors: list[EpisodeFactors | None] = [None] * n
         self.rngs: list[np.random.Generator | None] = [None] * n
         self._sims: list[tuple | None] = [None] * n  # (key, simulator, q0, v0, study CoM speed)
+        self._study_velocity: tuple[np.ndarray, float] | None = None  # (v0, its CoM speed [m/s])
         self._noisy_rows: list[int] = []
 
     # ---- episodes -------------------------------------------------------------------------------
@@ -193,8 +194,11 @@ class RobotBatch:
                 joint_coulomb=f.coulomb,
             )
             sim = Simulator(config, self.model)
-            q0, v0 = study_initial_state(self.model, sim.config)
-            study_speed = float(self.model.terms(q0, v0).com_vel[0])
+            q0 = study_initial_configuration(self.model, sim.config)
+            if self._study_velocity is None:  # the same on every ground (study_initial_velocity)
+                v0 = study_initial_velocity(self.model, q0)
+                self._study_velocity = (v0, float(self.model.terms(q0, v0).com_vel[0]))
+            v0, study_speed = self._study_velocity
             cached = (key, sim, q0, v0, study_speed)
             self._sims[i] = cached
         return cached

@@ -374,3 +374,33 @@ def env_batch_step(p, sp, x, terms, actions, mask, work, obs, out, obs32, limits
             env_robot_step(
                 p, sp[i], x[i], terms[i], actions[i], work[i], obs[i], out[i], obs32[i], limits, bounds, box32, cfg
             )
+
+
+@kernel
+def vector_step_outcomes(out, stepped, live, decisions, max_steps, rewards, terminated, truncated, done):
+    """The vector env's per-robot results of a step, in one pass after ``env_batch_step``.
+
+    For each robot i: rewards[i] = out[i, E_REWARD] and terminated[i] = out[i, E_TERMINATED] = 1
+    if ``stepped[i]`` (else 0 and False); decisions[i] += 1 if ``live[i]`` (the env steps of its
+    episode); truncated[i] = out[i, E_TRUNCATED] = 1 (if stepped) or, with ``max_steps`` > 0,
+    decisions[i] >= max_steps; done[i] = terminated[i] or truncated[i]. Returns the number of
+    robots done.
+    """
+    n_done = 0
+    for i in range(out.shape[0]):
+        if stepped[i]:
+            rewards[i] = out[i, E_REWARD]
+            terminated[i] = out[i, E_TERMINATED] == 1.0
+            truncated[i] = out[i, E_TRUNCATED] == 1.0
+        else:
+            rewards[i] = 0.0
+            terminated[i] = False
+            truncated[i] = False
+        if live[i]:
+            decisions[i] += 1
+        if max_steps > 0 and decisions[i] >= max_steps:
+            truncated[i] = True
+        done[i] = terminated[i] or truncated[i]
+        if done[i]:
+            n_done += 1
+    return n_done

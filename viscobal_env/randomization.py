@@ -79,7 +79,7 @@ class EpisodeFactors:
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-serialisable copy."""
-        out = dataclasses.asdict(self)
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         out["push"] = dict(self.push) if self.push is not None else None
         return out
 

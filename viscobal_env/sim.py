@@ -55,10 +55,25 @@ def study_initial_state(model: BipedModel, config: SimConfig) -> tuple[np.ndarra
     Returns:
         (q0 [8], v0 [7]).
     """
+    q = study_initial_configuration(model, config)
+    return q, study_initial_velocity(model, q)
+
+
+def study_initial_configuration(model: BipedModel, config: SimConfig) -> np.ndarray:
+    """The study's start configuration with the base lowered by m g / (2 K_z) [8]."""
     q = STUDY_Q0.copy()
     q[1] -= 0.5 * model.mass * model.gravity / config.stiffness
-    v = model.null_space_velocity(q, STUDY_V0)
-    return q, v
+    return q
+
+
+def study_initial_velocity(model: BipedModel, q: np.ndarray) -> np.ndarray:
+    """The study's start velocity projected on the contact null space at ``q`` [7].
+
+    The same on every ground: the contact Jacobian does not depend on the base height, the only
+    coordinate the ground changes (``tests/test_sim.py`` checks the bits over alpha), so a caller
+    resetting on many grounds may compute it once.
+    """
+    return model.null_space_velocity(q, STUDY_V0)
 
 
 class Simulator:

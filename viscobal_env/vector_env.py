@@ -267,7 +267,10 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
     def _load_actions(self, actions) -> np.ndarray:
         """Copy ``actions`` into the core's (N, 4) float64 buffer (checked like the single env's)."""
         buf = self.core.actions
-        np.copyto(buf, validation.real_array("actions", actions, buf.shape, "joint torques in [-1, 1]"))
+        if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == buf.shape:
+            np.copyto(buf, actions)  # a policy's float array (float16/32/64 convert exactly)
+        else:
+            np.copyto(buf, validation.real_array("actions", actions, buf.shape, "joint torques in [-1, 1]"))
         return buf
 
     def step(self, actions):
@@ -305,33 +308,25 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
                 self._reset_robot(int(i), None)
         if stepped is core.all_robots or stepped.any():
             core.run(stepped)
-        out = core.out
-        rewards = out[:, ek.E_REWARD].copy()
-        terminated = out[:, ek.E_TERMINATED] == 1.0
-        truncated = out[:, ek.E_TRUNCATED] == 1.0
-        if stepped is not core.all_robots:
-            idle = ~stepped
-            rewards[idle] = 0.0
-            terminated[idle] = False
-            truncated[idle] = False
-            if gave_up.any():
-                rewards[gave_up] = -core.reward.fall_penalty
-                terminated[gave_up] = True
-        if live is core.all_robots:
-            self._decisions += 1
-        else:
-            self._decisions[live] += 1
-        if self.max_episode_steps is not None:
-            truncated |= self._decisions >= self.max_episode_steps  # 0 for the robots just reset
-        done = terminated | truncated
-        infos = self._step_infos(done, stepped, gave_up, resetting)
+        n = self.num_envs
+        rewards, terminated = np.empty(n), np.empty(n, dtype=np.bool_)
+        truncated, done = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+        n_done = ek.vector_step_outcomes(
+            core.out, stepped, live, self._decisions, self.max_episode_steps or 0, rewards, terminated, truncated, done
+        )  # the robots just reset count 0 decisions
+        if gave_up is not self._none and gave_up.any():
+            rewards[gave_up] = -core.reward.fall_penalty
+            terminated[gave_up] = True
+            done |= gave_up
+            n_done = int(done.sum())
+        infos = self._step_infos(done, n_done, stepped, gave_up, resetting)
         return core.obs32.copy(), rewards, terminated, truncated, infos
 
-    def _step_infos(self, done, stepped, gave_up, resetting) -> dict[str, Any]:
-        """The step's info (``step_info``); in SAME_STEP mode resets the robots that ended."""
+    def _step_infos(self, done, n_done, stepped, gave_up, resetting) -> dict[str, Any]:
+        """The step's info (``step_info``); in SAME_STEP mode resets the robots that ended (``n_done`` of them)."""
         core, none = self.core, self._none
         every = self.step_info == "all"
-        if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and n_done:
             final_info = core.info_arrays(stepped & done, gave_up & done, none)
             final_obs = np.full(self.num_envs, None, dtype=object)
             for i in np.flatnonzero(done):
