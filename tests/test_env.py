@@ -249,6 +249,26 @@ def test_bad_residual_gates_are_rejected_with_their_name(gate):
         VisoElasticBalanceResidualEnv(gate_com_error=gate)
 
 
+def test_tsid_adm_on_stiff_ground_tolerates_almost_no_persistent_residual():
+    """docs/residual.md, table 1: a held 0.05 % hip torque (0.15 N m) topples TSID-Adm on alpha = 1 within 0.5 s."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    env = VisoElasticBalanceResidualEnv(residual_scale=1.0)
+    ground = {"stiffness": 1.0, "noise": False, "torque_filter": False, "push": None}
+
+    def fell_within(action, steps):
+        env.reset(seed=1, options=ground)
+        for _ in range(steps):
+            _, _, terminated, _, _ = env.step(np.asarray(action, dtype=np.float32))
+            if terminated:
+                return True
+        return False
+
+    assert not fell_within([0.0, 0.0, 0.0, 0.0], 100)  # the base alone stands 1 s
+    hip_offsets = [[s * 0.0005, 0, 0, 0] for s in (1, -1)] + [[0, 0, s * 0.0005, 0] for s in (1, -1)]
+    assert any(fell_within(a, 50) for a in hip_offsets)
+
+
 def test_rendered_frame_is_a_real_image(tmp_path):
     env = gym.make("VisoElasticBalance-v0", render_mode="rgb_array")
     env.reset(seed=0, options={"scenario": "soft"})

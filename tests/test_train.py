@@ -228,7 +228,7 @@ def test_hyperparameter_files_key_both_spellings_and_resolve_like_the_zoo():
     }
     assert residual.model_kwargs["learning_rate"](0.5) == pytest.approx(1.5e-5)  # lin_3e-5 at half-way
     assert residual.env_kwargs["residual_scale"] == 0.05
-    assert residual.env_kwargs["gate_com_error"] == [0.035, 0.07]
+    assert "gate_com_error" not in residual.env_kwargs  # tried, not shipped (the file's comments)
     assert residual.model_kwargs["gamma"] == 0.99 and "use_sde" not in residual.model_kwargs
     soft = load_hyperparams(ALGORITHMS["sac"])
     assert soft.normalize == {"norm_obs": True, "norm_reward": False, "gamma": 0.99} and soft.n_envs == 1

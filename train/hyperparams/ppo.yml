@@ -86,16 +86,17 @@ VisoElasticBalanceResidual-v0: &residual
     # evaluation episodes, and like the shipped 5 % it topples TSID-Adm on stiff ground (falls
     # within 0.6 s where the base stands) and adds one fall in 30 fresh episodes.
     residual_scale: 0.05
-    # The gate (agents/residual.py, docs/residual.md): the residual acts only once TSID-Adm's own
-    # estimated CoM error passes 35 mm, with full authority from 70 mm. Without it (the first
-    # shipped residual, agents/trained/residual-ppo) the residual rescued 4 of the base's 5 falls
-    # in 30 fresh episodes but added one, raised the state cost of the episodes that stood by
-    # 20-26 % and their snap cost 5x, and toppled the base on stiff ground: TSID-Adm tolerates
-    # no persistent residual there (0.05 % of the hip limit). Over 60 episodes of this
-    # distribution, TSID-Adm's estimated CoM error stayed below 31 mm in every episode it stood
-    # (46); it passed 35 mm at least 0.5 s before 6 of its 14 falls, 0.1-0.3 s before 5 more,
-    # and not by 0.1 s before the other 3 (they tipped over with the CoM within 20 mm).
-    gate_com_error: [0.035, 0.07]
+    # Also tried, not shipped: the gate (gate_com_error, agents/residual.py; docs/residual.md has
+    # the measurements): the residual acts only once TSID-Adm's own estimated CoM error passes
+    # 35 mm, fully from 70 mm (over 60 episodes of this distribution the base's error stayed
+    # below 31 mm in every episode it stood). 3 seeds x 300k each at 5 % and at 20 %, on the
+    # 30 fresh episodes of train.residual_vs_base the base alone would open the gate in 4 of its
+    # 5 falls (to 0.37-1 of full authority; the 5th tips over with the CoM within 35 mm) and in 1
+    # of its 25 standing episodes (to 0.3); in the other 24 the torques are the base's bit for
+    # bit. At 5 %: no fall added, none rescued, and in the standing episode with the gate open
+    # the state cost x1.003-1.08 and the snap cost x1.003-35. At 20 %: seeds 0 and 1 toppled that
+    # episode, seed 2 took its snap cost x66; none rescued. The gate keeps the residual from
+    # harming the base where the base is comfortable, but in 300k steps it learned no rescue.
     # The training distribution (issue 13; viscobal_env/randomization.py): ground stiffness
     # log-uniform over [0.01, 1] (the env's default, soft to stiff), the published sensor noise
     # in half the episodes, each noisy one with the paper's 30 Hz torque filter, the published
