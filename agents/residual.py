@@ -23,7 +23,7 @@ period.
 its authority in its nominal regime: a constant hip torque of 0.05 % of the limit (0.15 N m)
 topples it on stiff ground (alpha = 1) within 0.4 s, 1 % does on medium ground (alpha = 0.03),
 and a random held residual of 0.1 % (std 0.02 at scale 0.05) raised its state cost on medium
-ground from 2.8 to 4.2 mm (``docs/residual.md``). With a gate the residual's authority is
+ground from 2.8 to 4.1 mm (``docs/residual.md``). With a gate the residual's authority is
 
     g = clip((|c_hat - c*| - e_on) / (e_full - e_on), 0, 1),   action_env = clip(a_base + g scale r, -1, 1)
 
