@@ -124,12 +124,10 @@ class ResidualControllerWrapper(gym.Wrapper):
         self.base_config = {**self.base.config(), "estimator": estimator}
         self.residual_scale = float(residual_scale)
         self.policy_period = integer("policy_period (control steps per residual action)", policy_period, 1, 1000)
-        self._smoother = ActionMap(
-            "torque",
-            smoothing="none" if smoothing_hz is None else "lowpass",
-            smoothing_hz=20.0 if smoothing_hz is None else smoothing_hz,
-            dt=CONTROL_PERIOD,
-        )
+        if smoothing_hz is None:
+            self._smoother = ActionMap("torque", smoothing="none", dt=CONTROL_PERIOD)
+        else:
+            self._smoother = ActionMap("torque", smoothing="lowpass", smoothing_hz=smoothing_hz, dt=CONTROL_PERIOD)
         self.smoothing_hz = smoothing_hz
         self.gate_com_error = None if gate_com_error is None else _check_gate(gate_com_error)
         self._gate_max = 0.0
