@@ -27,7 +27,7 @@ from controllers.common import POSTURE_KP, QP_REGULARIZATION, equilibrium_torque
 from controllers.estimation import KinematicEstimator
 from controllers.force_distribution import ForceDistribution
 from controllers.lqr_tuning import AdmCtrlGains
-from controllers.qp import EqualityQP
+from controllers.qp import EqualityQP, run_stages
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
@@ -75,7 +75,8 @@ class AdmCtrl:
         p[ck.AC_KF : ck.AC_KF + 4] = [self.gains.kf_y, self.gains.kf_z] * 2
         self._state = p[ck.AC_SIZE :]
         self._tau = self._state[ck.ACS_TAU : ck.ACS_TAU + 4]
-        self._compiled = self._forces.qp.compiled
+        #: the QP the "osqp" backend solves in Python between the kernel's two stages (None: compiled)
+        self._python_qp = None if self._forces.qp.compiled else self._forces.qp
         self._fd_ws = self._forces.qp.workspace
         self._ik_ws = self._ik.workspace
 
@@ -120,12 +121,7 @@ class AdmCtrl:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        if self._compiled:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:  # the "osqp" backend solves the force QP in Python
-            self._step(ck.STAGE_LOAD, est, meas)
-            self._forces.qp.solve_in_place()
-            self._step(ck.STAGE_FINISH, est, meas)
+        run_stages(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:

@@ -36,7 +36,7 @@ from controllers.common import POSTURE_KD, POSTURE_KP, QP_REGULARIZATION
 from controllers.estimation import KinematicEstimator
 from controllers.force_distribution import ForceDistribution
 from controllers.lqr_tuning import TsidAdmGains
-from controllers.qp import EqualityQP
+from controllers.qp import EqualityQP, run_stages
 from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
@@ -107,7 +107,8 @@ class TsidAdm:
         h_reg[3:7] += W_POSTURE**2
         self._state = p[ck.TA_SIZE :]
         self._tau = self._state[ck.TAS_TAU : ck.TAS_TAU + 4]
-        self._compiled = self._forces.qp.compiled
+        #: the QP the "osqp" backend solves in Python between the kernel's two stages (None: compiled)
+        self._python_qp = None if self._forces.qp.compiled else self._forces.qp
         self._fd_ws = self._forces.qp.workspace
         self._qp_ws = self._qp.workspace
 
@@ -136,12 +137,7 @@ class TsidAdm:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        if self._compiled:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:  # the "osqp" backend solves the force QP in Python
-            self._step(ck.STAGE_LOAD, est, meas)
-            self._forces.qp.solve_in_place()
-            self._step(ck.STAGE_FINISH, est, meas)
+        run_stages(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:

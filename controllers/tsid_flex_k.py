@@ -47,7 +47,7 @@ from controllers.common import F_MIN, MU, POSTURE_KD, POSTURE_KP, QP_REGULARIZAT
 from controllers.estimation import KinematicEstimator
 from controllers.kernels import viability_bounds
 from controllers.lqr_tuning import TsidFlexKGains
-from controllers.qp import InequalityQP, cone_row_groups, friction_cone_rows
+from controllers.qp import InequalityQP, cone_row_groups, friction_cone_rows, run_stages
 from viscobal_env.model import BipedModel
 from viscobal_env.robot import REFERENCE_BASE_HEIGHT
 from viscobal_env.sensors import Measurement
@@ -177,7 +177,8 @@ class TsidFlexK:
         self._state = p[ck.FK_SIZE :]
         self._tau = self._state[ck.FKS_TAU : ck.FKS_TAU + 4]
         self._force_acc = self._state[ck.FKS_FORCE_ACC : ck.FKS_FORCE_ACC + 4]
-        self._compiled = self._qp.compiled
+        #: the QP the "osqp" backend solves in Python between the kernel's two stages (None: compiled)
+        self._python_qp = None if self._qp.compiled else self._qp
         self._qp_ws = self._qp.workspace
 
     @property
@@ -200,12 +201,7 @@ class TsidFlexK:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas, self._force_acc)  # u = f''_d of the previous step
-        if self._compiled:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:  # the "osqp" backend solves in Python
-            self._step(ck.STAGE_LOAD, est, meas)
-            self._qp.solve_in_place()
-            self._step(ck.STAGE_FINISH, est, meas)
+        run_stages(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:

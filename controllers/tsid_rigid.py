@@ -27,7 +27,7 @@ from controllers import kernels as ck
 from controllers.common import F_MIN, MU, POSTURE_KD, POSTURE_KP, QP_REGULARIZATION
 from controllers.estimation import KinematicEstimator
 from controllers.lqr_tuning import TsidRigidGains
-from controllers.qp import EqualityQP, InequalityQP, cone_row_groups, friction_cone_rows
+from controllers.qp import EqualityQP, InequalityQP, cone_row_groups, friction_cone_rows, run_stages
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
@@ -93,7 +93,8 @@ class TsidRigid:
         h_reg[7:11] += W_FORCE**2
         self._state = p[ck.TR_SIZE :]
         self._tau = self._state[ck.TRS_TAU : ck.TRS_TAU + 4]
-        self._compiled = self._qp.compiled
+        #: the QP the "osqp" backend solves in Python between the kernel's two stages (None: compiled)
+        self._python_qp = None if self._qp.compiled else self._qp
         self._qp_ws = self._qp.workspace
 
     @property
@@ -115,12 +116,7 @@ class TsidRigid:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        if self._compiled:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:  # the "osqp" backend solves in Python
-            self._step(ck.STAGE_LOAD, est, meas)
-            self._qp.solve_in_place()
-            self._step(ck.STAGE_FINISH, est, meas)
+        run_stages(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
