@@ -1,10 +1,11 @@
 """A residual agent against its base controller alone, on the same episodes of its training distribution.
 
     python -m train.residual_vs_base 30 agents/trained/residual-ppo/seed-0 agents/trained/residual-ppo/seed-1
+    python -m train.residual_vs_base 30 RUN_DIR --env-kwargs '{"residual_scale": 0.2, ...}'
 
-runs the residual env of the first agent's card (its training distribution) for ``n`` fresh
-episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a training or evaluation
-episode) once with a zero residual -- the base controller alone -- and once per agent, and prints
+runs the residual env of the first agent's card (its training distribution; ``--env-kwargs``
+another) for ``n`` fresh episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a
+training or evaluation episode) once with a zero residual -- the base controller alone -- and once per agent, and prints
 per policy: the fall rate, the mean return, the mean state cost of the episodes that stood, the
 median snap cost, and per agent the episodes where it fell while the base stood (and the
 reverse), those where its return is lower, those where its gate opened (a gated residual:
@@ -41,8 +42,12 @@ def summary(episodes: list[dict]) -> dict:
     }
 
 
-def compare(run_dirs: list[str | Path], n_episodes: int) -> dict:
-    """The base alone and each residual agent of ``run_dirs`` on the same ``n_episodes`` episodes."""
+def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None = None) -> dict:
+    """The base alone and each residual agent of ``run_dirs`` on the same ``n_episodes`` episodes.
+
+    The episodes are drawn from ``env_kwargs`` (the residual env's arguments), by default the
+    first agent's own: its training distribution.
+    """
     import gymnasium as gym
     import torch
 
@@ -52,10 +57,10 @@ def compare(run_dirs: list[str | Path], n_episodes: int) -> dict:
 
     torch.set_num_threads(1)
     agents = [load_agent(d) for d in run_dirs]
-    env = gym.make(agents[0].env_id, **agents[0].env_kwargs)
+    env = gym.make(agents[0].env_id, **(agents[0].env_kwargs if env_kwargs is None else env_kwargs))
     seeds = [EVAL_SEED_BASE + 10_000 + k for k in range(n_episodes)]
     base = run_episodes(ZeroResidual(), env, seeds)
-    out = {"episodes": n_episodes, "base": summary(base)}
+    out = {"episodes": n_episodes, "env_kwargs": env_kwargs or agents[0].env_kwargs, "base": summary(base)}
     for run_dir, agent in zip(run_dirs, agents, strict=True):
         mine = run_episodes(agent, env, seeds)
         pairs = list(zip(base, mine, strict=True))
@@ -80,11 +85,22 @@ def compare(run_dirs: list[str | Path], n_episodes: int) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m train.residual_vs_base N RUN_DIR ...``: print the comparison as JSON."""
+    """``python -m train.residual_vs_base N RUN_DIR ... [--env-kwargs JSON]``: the comparison as JSON."""
+    env_kwargs = None
+    if "--env-kwargs" in argv:
+        at = argv.index("--env-kwargs")
+        if at + 1 >= len(argv):
+            print("--env-kwargs needs a JSON object", file=sys.stderr)
+            return 2
+        env_kwargs = json.loads(argv[at + 1])
+        argv = argv[:at] + argv[at + 2 :]
     if len(argv) < 2 or not argv[0].isdigit() or int(argv[0]) < 1:
-        print("usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ...", file=sys.stderr)
+        print(
+            "usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ... [--env-kwargs JSON]",
+            file=sys.stderr,
+        )
         return 2
-    print(json.dumps(compare(argv[1:], int(argv[0])), indent=1))
+    print(json.dumps(compare(argv[1:], int(argv[0]), env_kwargs), indent=1))
     return 0
 
 
