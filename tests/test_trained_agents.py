@@ -85,3 +85,27 @@ def test_residual_vs_base_compares_on_the_same_episodes():
                                                          "median_snap_cost_m_s4"}  # fmt: skip
     mine = out[str(RESIDUAL_RUNS[0])]
     assert 0 <= mine["falls_where_base_stood"] <= 2 and 0 <= mine["episodes_with_lower_return"] <= 2
+
+
+TRIALS = Path(__file__).parents[1] / "agents" / "trials"
+GATED_RUNS = sorted(p.parent for p in TRIALS.glob("gated-residual-hard/seed-*/model.zip"))
+
+
+@pytest.mark.parametrize("run", GATED_RUNS, ids=lambda p: p.name)
+def test_the_gated_residual_is_its_base_bit_for_bit_where_the_base_is_comfortable(run):
+    """agents/trials/README.md: on the paper's stiff ground (where the ungated residual topples
+    TSID-Adm) the base's CoM error stays below the gate's 35 mm, so the agent's episode is the
+    base's exactly."""
+    from eval.agent_episode import run_agent_episode
+    from train.residual_vs_base import ZeroResidual
+    from viscobal_env.scenarios import SCENARIOS
+
+    agent = load_agent(run)
+    assert agent.env_kwargs["gate_com_error"] == [0.035, 0.07]
+    base = ZeroResidual()
+    base.env_id, base.env_kwargs = agent.env_id, agent.env_kwargs
+    for scenario in ("stiff", "medium"):
+        alone = run_agent_episode(base, SCENARIOS[scenario], seed=0, duration=1.0)
+        gated = run_agent_episode(agent, SCENARIOS[scenario], seed=0, duration=1.0)
+        assert alone.outcome == gated.outcome == "completed"
+        assert (gated.state_cost, gated.snap_cost) == (alone.state_cost, alone.snap_cost)
