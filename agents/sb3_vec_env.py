@@ -140,15 +140,16 @@ class SB3VecEnv(VecEnv):
         dones = terminated | truncated
         if not infos:  # step_info="ends" and no episode ended: the common step of a training run
             return obs, rewards.astype(np.float32), dones, [{"TimeLimit.truncated": False} for _ in self._rows]
+        # the top level of a vector info: the step or reset info of each robot, and the final_* entries
+        robot_keys = [key for key in infos if key not in ("final_obs", "final_info")]
         if self.venv.step_info == "ends":  # the top level holds only the resets of the robots that ended
             out = [{} for _ in self._rows]
         else:  # each robot's step info (the final infos go to the robots that ended, below)
-            keys = self.info_keys or [key for key in infos if key not in ("final_obs", "final_info")]
-            out = unbatch_infos(infos, self._rows, keys)
+            out = unbatch_infos(infos, self._rows, self.info_keys or robot_keys)
         if dones.any():
             ended = [int(i) for i in np.flatnonzero(dones)]
             finals = unbatch_infos(infos["final_info"], ended, self.info_keys)
-            resets = unbatch_infos(infos, ended, [key for key in infos if key not in ("final_obs", "final_info")])
+            resets = unbatch_infos(infos, ended, robot_keys)
             for i, final, reset_info in zip(ended, finals, resets, strict=True):
                 final["terminal_observation"] = infos["final_obs"][i]
                 final["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])

@@ -249,8 +249,11 @@ def test_the_study_initial_velocity_is_the_same_on_every_ground():
     from viscobal_env.sim import study_initial_configuration, study_initial_state, study_initial_velocity
 
     model = BipedModel()
-    v_once = study_initial_velocity(model, study_initial_configuration(model, SimConfig(stiffness_multiplier=1.0)))
+    q_once = study_initial_configuration(model, SimConfig(stiffness_multiplier=1.0))
+    v_once = study_initial_velocity(model, q_once)
+    speed_once = model.terms(q_once, v_once).com_vel[0]  # the env's study CoM speed, also computed once
     for alpha in np.geomspace(1e-3, 3.0, 40):
         q, v = study_initial_state(model, SimConfig(stiffness_multiplier=float(alpha)))
         assert np.array_equal(v, v_once), alpha
+        assert model.terms(q, v).com_vel[0] == speed_once
         assert np.array_equal(q, study_initial_configuration(model, SimConfig(stiffness_multiplier=float(alpha))))

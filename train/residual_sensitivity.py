@@ -20,12 +20,14 @@ Deterministic (fixed reset seeds); ~5 min on one core.
 
 from __future__ import annotations
 
+import itertools
 import sys
 from pathlib import Path
 
 import numpy as np
 
 ALPHAS = (0.01, 0.03, 0.1, 0.3, 1.0)
+GROUNDS = tuple(itertools.product(ALPHAS, (False, True)))  # (alpha, sensor noise with the 30 Hz filter)
 OFFSETS = (0.0005, 0.002, 0.01)  # share of the joint's torque limit
 STDS = (0.0, 0.02, 0.14)  # residual std, in units of the residual range
 JOINTS = ("right hip", "right knee", "left hip", "left knee")
@@ -34,14 +36,14 @@ N_DISTRIBUTION_EPISODES = 60
 DISTRIBUTION_SEEDS = 500  # first reset seed of experiment 3
 
 
-def _episode(env, policy, options=None, seed=SEED) -> dict:
-    """Run one episode with ``policy(step) -> residual``; its fall, length [s] and costs."""
+def _episode(env, residual, options=None, seed=SEED) -> dict:
+    """Run one episode with ``residual()`` as each step's residual action; its fall, length [s] and costs."""
     env.reset(seed=seed, options=options)
     errors = []
     steps = 0
     terminated = truncated = False
     while not (terminated or truncated):
-        _, _, terminated, truncated, info = env.step(policy(steps))
+        _, _, terminated, truncated, info = env.step(residual())
         errors.append(env.inner.base.com_error())
         steps += 1
     return {
@@ -63,18 +65,15 @@ def constant_offsets() -> list[dict]:
 
     env = VisoElasticBalanceResidualEnv(residual_scale=1.0)
     rows = []
-    for alpha in ALPHAS:
-        for noise in (False, True):
-            for magnitude in OFFSETS:
-                falls = []
-                for joint in range(4):
-                    for sign in (1.0, -1.0):
-                        action = np.zeros(4, dtype=np.float32)
-                        action[joint] = sign * magnitude
-                        run = _episode(env, lambda _, a=action: a, _ground(alpha, noise))
-                        if run["fell"]:
-                            falls.append((JOINTS[joint], sign, run["duration_s"]))
-                rows.append({"alpha": alpha, "noise": noise, "magnitude": magnitude, "falls": falls})
+    for (alpha, noise), magnitude in itertools.product(GROUNDS, OFFSETS):
+        falls = []
+        for joint, sign in itertools.product(range(4), (1.0, -1.0)):
+            action = np.zeros(4, dtype=np.float32)
+            action[joint] = sign * magnitude
+            run = _episode(env, lambda a=action: a, _ground(alpha, noise))
+            if run["fell"]:
+                falls.append((JOINTS[joint], sign, run["duration_s"]))
+        rows.append({"alpha": alpha, "noise": noise, "magnitude": magnitude, "falls": falls})
     return rows
 
 
@@ -84,21 +83,12 @@ def random_residuals() -> list[dict]:
 
     env = VisoElasticBalanceResidualEnv(residual_scale=0.05)
     rows = []
-    for alpha in ALPHAS:
-        for noise in (False, True):
-            for std in STDS:
-                rng = np.random.default_rng(SEED)
-                run = _episode(
-                    env, lambda _, r=rng, s=std: (s * r.standard_normal(4)).astype(np.float32), _ground(alpha, noise)
-                )
-                rows.append(
-                    {
-                        "alpha": alpha,
-                        "noise": noise,
-                        "std": std,
-                        **{k: v for k, v in run.items() if k != "com_errors_m"},
-                    }
-                )
+    for (alpha, noise), std in itertools.product(GROUNDS, STDS):
+        rng = np.random.default_rng(SEED)
+        run = _episode(env, lambda r=rng, s=std: (s * r.standard_normal(4)).astype(np.float32), _ground(alpha, noise))
+        rows.append({"alpha": alpha, "noise": noise, "std": std, "fell": run["fell"],
+                     "duration_s": run["duration_s"], "state_cost_m": run["state_cost_m"],
+                     "snap_cost_m_s4": run["snap_cost_m_s4"]})  # fmt: skip
     return rows
 
 
@@ -111,7 +101,7 @@ def base_com_errors(env_kwargs: dict) -> list[dict]:
     zero = np.zeros(4, dtype=np.float32)
     rows = []
     for seed in range(DISTRIBUTION_SEEDS, DISTRIBUTION_SEEDS + N_DISTRIBUTION_EPISODES):
-        run = _episode(env, lambda _: zero, None, seed)
+        run = _episode(env, lambda: zero, None, seed)
         e = run["com_errors_m"]
         factors = env.inner.env.unwrapped.factors
         before = [float(e[max(0, len(e) - k)]) for k in (50, 30, 10)] if run["fell"] else None
@@ -142,20 +132,19 @@ def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict]) -> st
         "| alpha | noise | " + " | ".join(f"{100 * m:g} %" for m in OFFSETS) + " |",
         "|---|---|" + "---|" * len(OFFSETS),
     ]
-    base = {(r["alpha"], r["noise"]): r for r in randoms if r["std"] == 0.0}
-    for alpha in ALPHAS:
-        for noise in (False, True):
-            cells = []
-            for m in OFFSETS:
-                row = next(r for r in offsets if r["alpha"] == alpha and r["noise"] == noise and r["magnitude"] == m)
-                falls = row["falls"]
-                text = f"{len(falls)}/8"
-                if falls:
-                    joints = sorted({name.split()[1] for name, _, _ in falls})
-                    text += f" ({', '.join(joints)}; first at {min(t for _, _, t in falls):.2f} s)"
-                cells.append(text)
-            star = "\\*" if base[(alpha, noise)]["fell"] else ""
-            lines.append(f"| {alpha:g} | {'yes' if noise else 'no'}{star} | " + " | ".join(cells) + " |")
+    by_offset = {(r["alpha"], r["noise"], r["magnitude"]): r["falls"] for r in offsets}
+    by_std = {(r["alpha"], r["noise"], r["std"]): r for r in randoms}
+    for alpha, noise in GROUNDS:
+        cells = []
+        for m in OFFSETS:
+            falls = by_offset[(alpha, noise, m)]
+            text = f"{len(falls)}/8"
+            if falls:
+                joints = sorted({name.split()[1] for name, _, _ in falls})
+                text += f" ({', '.join(joints)}; first at {min(t for _, _, t in falls):.2f} s)"
+            cells.append(text)
+        star = "\\*" if by_std[(alpha, noise, 0.0)]["fell"] else ""
+        lines.append(f"| {alpha:g} | {'yes' if noise else 'no'}{star} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "## 2. Random held residuals",
@@ -167,14 +156,13 @@ def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict]) -> st
         "| alpha | noise | " + " | ".join(f"std {s:g}" for s in STDS) + " |",
         "|---|---|" + "---|" * len(STDS),
     ]
-    for alpha in ALPHAS:
-        for noise in (False, True):
-            cells = []
-            for s in STDS:
-                r = next(x for x in randoms if x["alpha"] == alpha and x["noise"] == noise and x["std"] == s)
-                fell = f" F at {r['duration_s']:.2f} s" if r["fell"] else ""
-                cells.append(f"{1e3 * r['state_cost_m']:.2f} / {r['snap_cost_m_s4']:.0f}{fell}")
-            lines.append(f"| {alpha:g} | {'yes' if noise else 'no'} | " + " | ".join(cells) + " |")
+    for alpha, noise in GROUNDS:
+        cells = []
+        for std in STDS:
+            r = by_std[(alpha, noise, std)]
+            fell = f" F at {r['duration_s']:.2f} s" if r["fell"] else ""
+            cells.append(f"{1e3 * r['state_cost_m']:.2f} / {r['snap_cost_m_s4']:.0f}{fell}")
+        lines.append(f"| {alpha:g} | {'yes' if noise else 'no'} | " + " | ".join(cells) + " |")
     stood = [r for r in errors if not r["fell"]]
     fell = [r for r in errors if r["fell"]]
     peaks = np.array([r["max_error_m"] for r in stood])

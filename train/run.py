@@ -29,7 +29,7 @@ env (``agents.sb3_vec_env.SB3VecEnv`` in a ``VecMonitor``: one compiled call ste
 robot i the single env reset with seed base + i, as ``DummyVecEnv``'s env i) and every other
 env id, or an entry with an ``env_wrapper``, on a ``DummyVecEnv``. Measured on this project's
 2-core machines with the shipped PPO settings (n_envs 8), rollout collection per env step:
-~70 us batched (``viscobal bench train``), ~110 us DummyVecEnv, ~420 us SubprocVecEnv (whose
+~60 us batched (``viscobal bench train``), ~110 us DummyVecEnv, ~420 us SubprocVecEnv (whose
 pipe round trip per step costs more than the env step it would parallelise); "batched",
 "dummy" and "subproc" force one.
 """
@@ -68,9 +68,10 @@ def configure_torch(threads: int) -> None:
 
     SB3 builds a ``torch.distributions.Normal`` from its own network's outputs at every policy
     call and scores its own samples; torch's default argument validation re-checks both each
-    time (a few tensor reductions and a device sync), which cost ~7 us per env step of PPO's
-    rollout at n_envs = 8 with our 256x256 networks (``viscobal bench train``). Turning it off
-    changes no number: it only raises errors on invalid arguments.
+    time (a few tensor reductions and a device sync): with them on, ``viscobal bench train``'s
+    ``ppo_policy_overhead_step_n8`` (n_envs = 8, our 256x256 networks) measured 52.6 us per env
+    step, with them off 45.1 us (one idle run each, same session). Turning them off changes no
+    number: they only raise errors on invalid arguments.
     """
     import torch
 

@@ -239,6 +239,17 @@ def bench_env_step(runs: int) -> list[float]:
     return _env_step_times(env, lambda obs, start: action, 50 * runs)
 
 
+def bench_env_reset(runs: int) -> list[float]:
+    """One ``VisoElasticBalance-v0`` reset with the default randomisation: a new ground (and simulator) each time."""
+    import gymnasium as gym
+
+    import viscobal_env  # noqa: F401
+
+    env = gym.make("VisoElasticBalance-v0")
+    env.reset(seed=0)
+    return _per_call(env.reset, 10, runs)
+
+
 def bench_env_step_tsid_adm(runs: int) -> list[float]:
     """One env step plus the TSID-Adm policy's ``predict`` (gain set 2), medium ground."""
     import gymnasium as gym
@@ -303,6 +314,7 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
     "train": TRAIN_SUITE,
     "env": {
         "env_step": bench_env_step,
+        "env_reset": bench_env_reset,
         "env_step_tsid-adm": bench_env_step_tsid_adm,
         "env_render_rgb_array": bench_env_render_rgb_array,
         "vector_env_step_n32": bench_vector_env_step_n32,

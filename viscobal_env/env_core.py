@@ -177,8 +177,12 @@ class RobotBatch:
         self.no_robots = np.zeros(n, dtype=np.bool_)  # (not copies) for the fast path of the common case
         self.factors: list[EpisodeFactors | None] = [None] * n
         self.rngs: list[np.random.Generator | None] = [None] * n
-        self._sims: list[tuple | None] = [None] * n  # (key, simulator, q0, v0, study CoM speed)
-        self._study_velocity: tuple[np.ndarray, float] | None = None  # (v0, its CoM speed [m/s])
+        self._sims: list[tuple | None] = [None] * n  # (key, simulator, q0)
+        # The study's start velocity and its lateral CoM speed [m/s]: the same on every ground
+        # (``study_initial_velocity``), so computed once here rather than at each reset.
+        q_ref = study_initial_configuration(self.model, SimConfig())
+        self._study_v0 = study_initial_velocity(self.model, q_ref)
+        self._study_speed = float(self.model.terms(q_ref, self._study_v0).com_vel[0])
         self._noisy_rows: list[int] = []
 
     # ---- episodes -------------------------------------------------------------------------------
@@ -194,12 +198,7 @@ class RobotBatch:
                 joint_coulomb=f.coulomb,
             )
             sim = Simulator(config, self.model)
-            q0 = study_initial_configuration(self.model, sim.config)
-            if self._study_velocity is None:  # the same on every ground (study_initial_velocity)
-                v0 = study_initial_velocity(self.model, q0)
-                self._study_velocity = (v0, float(self.model.terms(q0, v0).com_vel[0]))
-            v0, study_speed = self._study_velocity
-            cached = (key, sim, q0, v0, study_speed)
+            cached = (key, sim, study_initial_configuration(self.model, sim.config))
             self._sims[i] = cached
         return cached
 
@@ -217,8 +216,8 @@ class RobotBatch:
         """
         self.rngs[i] = rng
         f = self.randomization.draw(rng, options)
-        _, sim, q0, v0, study_speed = self._simulator(i, f)
-        sim.reset(q0, v0 * (f.init_com_speed / study_speed) * f.init_direction)
+        _, sim, q0 = self._simulator(i, f)
+        sim.reset(q0, self._study_v0 * (f.init_com_speed / self._study_speed) * f.init_direction)
         x, w, obs, out = self.x[i], self.work[i], self.obs[i], self.out[i]
         sim.copy_state(self.sp[i], x, self.terms[i])
         config = sim.config
