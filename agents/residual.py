@@ -240,6 +240,16 @@ class VisoElasticBalanceResidualEnv(gym.Env):
         self.render_mode = base.render_mode
         self.observation_structure = base.observation_structure
 
+    @property
+    def policy_period(self) -> int:
+        """Control steps per residual action (the residual's, not the base env's 1)."""
+        return self.inner.policy_period
+
+    @property
+    def control_period(self) -> float:
+        """The base env's control period [s]."""
+        return self.inner.env.control_period
+
     def reset(self, *, seed: int | None = None, options=None):
         """Reset the base env (seeded) and the base controller."""
         super().reset(seed=seed)

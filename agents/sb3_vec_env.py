@@ -11,7 +11,10 @@ N robots is one compiled call (``viscobal_env.vector_env``). The adapter gives S
 - ``infos[i]`` is the single env's info of robot i (the keys of ``info_keys`` only, if given:
   fewer keys, less per-step work); with ``step_info="ends"`` it is empty except at an episode
   end (the final info), which is all SB3's algorithms, ``VecMonitor`` and ``VecNormalize`` read
-  (``viscobal train`` uses it: 7.3 instead of 15 us per robot step at n = 8, measured);
+  (``viscobal train`` uses it: 7.3 instead of 15 us per robot step at n = 8, measured). In that
+  mode the vector env runs with its ``step_info="none"`` and hands over each ended episode's
+  final and reset info as the single env's dicts (``EpisodeEnd``), with no arrays over robots
+  in between;
 - ``seed(s)`` / ``set_options(...)`` apply at the next ``reset`` only (SB3 2.x ``_seeds`` and
   ``_options``), robot i seeded with s + i, so that robot i is the single env reset with seed s + i;
 - rewards as float32, as ``DummyVecEnv``.
@@ -36,7 +39,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
-from viscobal_env import MAX_EPISODE_STEPS
+from viscobal_env import MAX_EPISODE_STEPS, validation
 from viscobal_env.vector_env import VisoElasticBalanceVectorEnv
 
 
@@ -74,12 +77,13 @@ class SB3VecEnv(VecEnv):
 
     Args:
         num_envs: the number of robots (ignored with ``venv``).
-        venv: an existing ``VisoElasticBalanceVectorEnv`` in SAME_STEP autoreset mode; by default
-            one is built from ``num_envs``, ``max_episode_steps`` and ``env_kwargs``.
+        venv: an existing ``VisoElasticBalanceVectorEnv`` in SAME_STEP autoreset mode (its
+            ``step_info`` "all" or "none" gives this adapter's "all" or "ends"); by default one is
+            built from ``num_envs``, ``max_episode_steps``, ``step_info`` and ``env_kwargs``.
         max_episode_steps: the time limit in env steps, as ``gym.make``'s ``TimeLimit`` (the
             registered 6000), or None.
         info_keys: the single-env info keys to put in ``infos[i]`` (default all).
-        step_info: "all" (default) or "ends": the vector env's ``step_info`` (module docstring).
+        step_info: "all" (default) or "ends" (module docstring); ignored with ``venv``.
         **env_kwargs: the single env's arguments (stiffness_range, noise_probability, ...).
     """
 
@@ -94,9 +98,10 @@ class SB3VecEnv(VecEnv):
         **env_kwargs,
     ) -> None:
         if venv is None:
+            mode = validation.choice("step_info", step_info, ("all", "ends"))
             venv = VisoElasticBalanceVectorEnv(
                 1 if num_envs is None else num_envs, autoreset_mode=AutoresetMode.SAME_STEP,
-                max_episode_steps=max_episode_steps, step_info=step_info, **env_kwargs,
+                max_episode_steps=max_episode_steps, step_info="all" if mode == "all" else "none", **env_kwargs,
             )  # fmt: skip
         elif env_kwargs:
             raise TypeError(f"pass either venv or env arguments, not both (got {sorted(env_kwargs)})")
@@ -105,6 +110,8 @@ class SB3VecEnv(VecEnv):
                 f"SB3VecEnv needs a vector env with autoreset_mode=SAME_STEP (SB3 resets in the ending step), "
                 f"got {venv.autoreset_mode}"
             )
+        if venv.step_info not in ("all", "none"):
+            raise ValueError(f"SB3VecEnv needs a vector env with step_info 'all' or 'none', got {venv.step_info!r}")
         self.venv = venv
         self.info_keys = None if info_keys is None else tuple(info_keys)
         self._actions: np.ndarray | None = None
@@ -138,14 +145,21 @@ class SB3VecEnv(VecEnv):
         """One step of every robot; same-step autoreset with SB3's info keys (module docstring)."""
         obs, rewards, terminated, truncated, infos = self.venv.step(self._actions)
         dones = terminated | truncated
-        if not infos:  # step_info="ends" and no episode ended: the common step of a training run
-            return obs, rewards.astype(np.float32), dones, [{"TimeLimit.truncated": False} for _ in self._rows]
+        if self.venv.step_info == "none":  # "ends": only the ended episodes' final infos
+            out = [{"TimeLimit.truncated": False} for _ in self._rows]
+            for end in self.venv.episode_ends:
+                i = end.robot
+                final = end.final_info
+                if self.info_keys is not None:
+                    final = {key: final[key] for key in self.info_keys if key in final}
+                final["terminal_observation"] = end.final_obs
+                final["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+                out[i] = final
+                self.reset_infos[i] = end.reset_info
+            return obs, rewards.astype(np.float32), dones, out
         # the top level of a vector info: the step or reset info of each robot, and the final_* entries
         robot_keys = [key for key in infos if key not in ("final_obs", "final_info")]
-        if self.venv.step_info == "ends":  # the top level holds only the resets of the robots that ended
-            out = [{} for _ in self._rows]
-        else:  # each robot's step info (the final infos go to the robots that ended, below)
-            out = unbatch_infos(infos, self._rows, self.info_keys or robot_keys)
+        out = unbatch_infos(infos, self._rows, self.info_keys or robot_keys)
         if dones.any():
             ended = [int(i) for i in np.flatnonzero(dones)]
             finals = unbatch_infos(infos["final_info"], ended, self.info_keys)

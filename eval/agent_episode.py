@@ -122,9 +122,8 @@ def _robot_env(env):
 
 def policy_period_s(env) -> float:
     """Simulated time of one env step [s] (the control period x the agent's policy period)."""
-    outer = env.unwrapped
-    period = outer.inner.policy_period if hasattr(outer, "inner") else outer.policy_period  # residual: its own
-    return _robot_env(env).control_period * period
+    outer = env.unwrapped  # the env, or the residual env (its own policy period)
+    return outer.control_period * outer.policy_period
 
 
 def base_com(env) -> np.ndarray:

@@ -173,6 +173,34 @@ def test_step_info_ends_drops_only_the_infos_of_episodes_that_go_on(mode):
         VisoElasticBalanceVectorEnv(2, step_info="some")
 
 
+@pytest.mark.parametrize("mode", ["SameStep", "NextStep"])
+def test_step_info_none_returns_empty_infos_and_in_same_step_mode_the_single_envs_ends(mode):
+    actions = _actions(400, 3, seed=4, give_up=[(30, 1)])
+    full = VisoElasticBalanceVectorEnv(3, autoreset_mode=mode, **RANDOMISED)
+    bare = VisoElasticBalanceVectorEnv(3, autoreset_mode=mode, step_info="none", **RANDOMISED)
+    full.reset(seed=8)
+    bare.reset(seed=8)
+    ends = 0
+    for acts in actions:
+        a, b = full.step(acts), bare.step(acts)
+        for x, y in zip(a[:4], b[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        assert b[4] == {}
+        ended = np.flatnonzero(a[2] | a[3])
+        if mode == "NextStep":
+            assert bare.episode_ends == []
+            continue
+        assert [end.robot for end in bare.episode_ends] == ended.tolist()
+        infos = a[4]
+        for end in bare.episode_ends:
+            ends += 1
+            i = end.robot
+            assert end.final_obs.dtype == np.float32 and np.array_equal(end.final_obs, infos["final_obs"][i])
+            _assert_info_row(end.final_info, infos["final_info"], i, ("final", i))
+            _assert_info_row(end.reset_info, infos, i, ("reset", i))
+    assert ends >= 3 or mode == "NextStep"
+
+
 def test_seeding_an_int_seeds_robot_i_with_seed_plus_i_and_is_deterministic():
     a = VisoElasticBalanceVectorEnv(3, **RANDOMISED)
     b = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point", **RANDOMISED)
@@ -282,6 +310,56 @@ class _Replay:
     def standard_normal(self, n):
         assert n == 11
         return self.normals.copy()
+
+
+def _assert_same_dict(single: dict, mine: dict, where) -> None:
+    """Two per-robot info dicts hold the same keys, types and bits (nested dicts alike)."""
+    assert set(mine) == set(single), (where, set(mine) ^ set(single))
+    for key, value in single.items():
+        if isinstance(value, np.ndarray):
+            assert mine[key].dtype == value.dtype and np.array_equal(mine[key], value), (where, key)
+        elif isinstance(value, dict):
+            _assert_same_dict(value, mine[key], (*where, key))
+        else:
+            assert type(mine[key]) is type(value) and mine[key] == value, (where, key, value, mine[key])
+
+
+@pytest.mark.parametrize("step_info", ["ends", "all"])
+def test_sb3_adapter_is_n_single_envs_with_same_step_autoreset(step_info):
+    """SB3's semantics on the batch: robot i is the single env seeded s + i, reset in its ending step."""
+    from agents.sb3_vec_env import SB3VecEnv
+
+    seeds = [11, 12, 13, 14]
+    actions = _actions(700, 4, seed=5, give_up=[(9, 2), (61, 0)])
+    venv = SB3VecEnv(4, step_info=step_info, **RANDOMISED)
+    venv.seed(seeds[0])
+    obs = venv.reset()
+    singles = [gym.make(ENV_ID, **RANDOMISED) for _ in seeds]
+    for i, (env, seed) in enumerate(zip(singles, seeds, strict=True)):
+        o, info = env.reset(seed=seed)
+        assert np.array_equal(obs[i], o)
+        _assert_same_dict(info, venv.reset_infos[i], ("reset", i))
+    ends = 0
+    for t, acts in enumerate(actions):
+        obs, rewards, dones, infos = venv.step(acts)
+        assert rewards.dtype == np.float32 and dones.dtype == np.bool_
+        for i, env in enumerate(singles):
+            o, r, te, tr, info = env.step(acts[i])
+            assert rewards[i] == np.float32(r) and dones[i] == (te or tr), (t, i)
+            mine = dict(infos[i])
+            assert mine.pop("TimeLimit.truncated") == (tr and not te), (t, i)
+            if te or tr:
+                ends += 1
+                assert np.array_equal(mine.pop("terminal_observation"), o), (t, i)
+                _assert_same_dict(info, mine, ("final", t, i))
+                o, info = env.reset()
+                _assert_same_dict(info, venv.reset_infos[i], ("reset", t, i))
+            elif step_info == "all":
+                _assert_same_dict(info, mine, (t, i))
+            else:
+                assert mine == {}, (t, i)
+            assert np.array_equal(obs[i], o), (t, i)
+    assert ends >= 8
 
 
 def test_sb3_adapter_learns_and_normalises():

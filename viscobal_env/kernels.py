@@ -227,9 +227,14 @@ def rigid_body_terms(p, q, v, full, terms):
             jyi = sc[o + 2 + i]
             jzi = sc[o + 9 + i]
             terms[OFF_H + i] += m * (jyi * gy + jzi * gz)
-            for bb in range(ncols):
+            # M is symmetric: each product once (the columns ascend, so j <= i), written to both
+            # halves (the same bits as computing M[j, i] on its own: products commute exactly)
+            for bb in range(a):
                 j = _BODY_COLS[b, bb]
-                terms[OFF_M + 7 * i + j] += m * (jyi * sc[o + 2 + j] + jzi * sc[o + 9 + j])
+                mij = m * (jyi * sc[o + 2 + j] + jzi * sc[o + 9 + j])
+                terms[OFF_M + 7 * i + j] += mij
+                terms[OFF_M + 7 * j + i] += mij
+            terms[OFF_M + 8 * i] += m * (jyi * jyi + jzi * jzi)
         terms[OFF_M + 7 * 2 + 2] += inertia
         if hip_v > 0:
             terms[OFF_M + 7 * 2 + hip_v] += inertia

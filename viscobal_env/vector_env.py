@@ -38,7 +38,11 @@ stepped) and, for the robots reset, ``factors``: a dict of arrays per factor (``
 strings as object arrays) with its own masks. ``step_info="ends"`` leaves out the info of the
 robots whose episode goes on (a step's info then holds only the resets and, in SAME_STEP mode,
 ``final_obs``/``final_info`` of the episodes that ended: all an RL training loop reads; building
-the per-robot info costs about as much as the physics of a 1 ms step).
+the per-robot info costs about as much as the physics of a 1 ms step). ``step_info="none"``
+returns an empty info at every step; in SAME_STEP mode the episodes that ended in the last step
+are then in ``episode_ends``, one ``EpisodeEnd(robot, final_obs, final_info, reset_info)`` each,
+with the single env's own dicts (what an adapter to per-robot infos, such as
+``agents.sb3_vec_env.SB3VecEnv``, needs: no round trip through arrays over robots).
 
 Actions: an (N, 4) array of real numbers (any real dtype), each row as the single env's action;
 an all-NaN row is that robot's give-up signal (its episode terminates without stepping), a row
@@ -48,7 +52,7 @@ with some non-finite entries raises ``ValueError`` before any robot steps.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
@@ -62,6 +66,15 @@ from viscobal_env.env_core import RobotBatch, TaskAttributes
 from viscobal_env.errors import ConfigError
 from viscobal_env.layout import OBS_HIGH, OBS_LOW
 from viscobal_env.randomization import check_options
+
+
+class EpisodeEnd(NamedTuple):
+    """An episode that ended in the last step (``step_info="none"``, SAME_STEP mode): the single env's results."""
+
+    robot: int
+    final_obs: np.ndarray  # the episode's last observation, float32 (23,)
+    final_info: dict[str, Any]  # the info of its last step
+    reset_info: dict[str, Any]  # the info of the robot's reset into its next episode
 
 
 class RobotView:
@@ -138,8 +151,9 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         autoreset_mode: ``AutoresetMode`` (or its value): NEXT_STEP (default), SAME_STEP, DISABLED.
         render_mode: None or "rgb_array" (``render`` returns one frame per robot).
         frame_skip: control steps per rendered frame, as the single env's (sets ``render_fps``).
-        step_info: "all" (default: every robot's info at every step) or "ends" (only the infos
-            of episode ends and resets, module docstring).
+        step_info: "all" (default: every robot's info at every step), "ends" (only the infos
+            of episode ends and resets) or "none" (empty infos; the ends in ``episode_ends``),
+            module docstring.
         **env_kwargs: the single env's task arguments (stiffness_range, ..., episode_duration).
     """
 
@@ -157,7 +171,7 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         **env_kwargs,
     ) -> None:
         n = validation.integer("num_envs", num_envs, 1)
-        self.step_info = validation.choice("step_info", step_info, ("all", "ends"))
+        self.step_info = validation.choice("step_info", step_info, ("all", "ends", "none"))
         if max_episode_steps is not None:
             max_episode_steps = validation.integer("max_episode_steps", max_episode_steps, 1)
         try:
@@ -190,6 +204,8 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         self._needs_reset = np.ones(n, dtype=np.bool_)  # no episode yet, or ended (autoreset pending)
         self._decisions = np.zeros(n, dtype=np.int64)  # env steps of each episode (the time limit)
         self._none = core.no_robots
+        #: The episodes that ended in the last step, with ``step_info="none"`` in SAME_STEP mode.
+        self.episode_ends: list[EpisodeEnd] = []
         self._started = False
         self._renderer = None
 
@@ -255,6 +271,7 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
                 self._rngs[i], self._rng_seeds[i] = seeding.np_random(seeds[i])
             self._reset_robot(i, checked)
         self._started = True
+        self.episode_ends = []
         return self.core.obs32.copy(), self.core.info_arrays(self._none, self._none, mask)
 
     def _reset_robot(self, i: int, options: dict[str, Any] | None) -> None:
@@ -326,6 +343,8 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         """The step's info (``step_info``); in SAME_STEP mode resets the robots that ended (``n_done`` of them)."""
         core, none = self.core, self._none
         every = self.step_info == "all"
+        if self.step_info == "none":
+            return self._record_episode_ends(done, n_done, gave_up)
         if self.autoreset_mode == AutoresetMode.SAME_STEP and n_done:
             final_info = core.info_arrays(stepped & done, gave_up & done, none)
             final_obs = np.full(self.num_envs, None, dtype=object)
@@ -347,6 +366,22 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         if self.autoreset_mode == AutoresetMode.SAME_STEP:
             return {}  # nobody ended, nobody was reset
         return core.info_arrays(stepped & done, gave_up & done, resetting)  # an ending step's info, resets
+
+    def _record_episode_ends(self, done, n_done, gave_up) -> dict[str, Any]:
+        """``step_info="none"``: an empty info; in SAME_STEP mode reset the robots that ended into ``episode_ends``."""
+        if self.autoreset_mode != AutoresetMode.SAME_STEP:
+            self._needs_reset = done
+            return {}
+        ends = []
+        if n_done:
+            core = self.core
+            for i in np.flatnonzero(done):
+                i = int(i)
+                obs, _, _, _, final_info = core.give_up(i) if gave_up[i] else core.step_result(i)
+                self._reset_robot(i, None)
+                ends.append(EpisodeEnd(i, obs, final_info, core.reset_info(i)))
+        self.episode_ends = ends
+        return {}
 
     # ---- sub-env access (Gymnasium's call/get_attr/set_attr) ---------------------------------------
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
