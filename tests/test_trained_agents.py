@@ -85,6 +85,9 @@ def test_residual_vs_base_compares_on_the_same_episodes():
                                                          "median_snap_cost_m_s4"}  # fmt: skip
     mine = out[str(RESIDUAL_RUNS[0])]
     assert 0 <= mine["falls_where_base_stood"] <= 2 and 0 <= mine["episodes_with_lower_return"] <= 2
+    counts = ("falls_where_base_stood", "episodes_with_lower_return", "higher_state_cost_where_both_stood",
+              "higher_snap_cost_where_both_stood")  # fmt: skip
+    assert mine["never_worse"] is (sum(mine[key] for key in counts) == 0)
 
 
 TRIALS = Path(__file__).parents[1] / "agents" / "trials"

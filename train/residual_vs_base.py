@@ -10,8 +10,10 @@ per policy: the fall rate, the mean return, the mean state cost of the episodes 
 median snap cost, and per agent the episodes where it fell while the base stood (and the
 reverse), those where its return is lower, those where its gate opened (a gated residual:
 elsewhere it is the base bit for bit), and, over the episodes both stood, how many have a higher
-state or snap cost and the largest ratio of each to the base's. This is the check behind
-"never worse than its base" in README.md.
+state or snap cost and the largest ratio of each to the base's. ``never_worse`` is the verdict
+of that check, episode by episode: no fall where the base stood, no lower return, and, where
+both stood, neither cost higher than the base's. This is the check behind "never worse than its
+base" in README.md.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
         mine = run_episodes(agent, env, seeds)
         pairs = list(zip(base, mine, strict=True))
         both = [(b, m) for b, m in pairs if not (b["terminated"] or m["terminated"])]
-        out[str(run_dir)] = {
+        out[str(run_dir)] = row = {
             **summary(mine),
             "falls_where_base_stood": sum(m["terminated"] and not b["terminated"] for b, m in pairs),
             "stands_where_base_fell": sum(b["terminated"] and not m["terminated"] for b, m in pairs),
@@ -81,6 +83,12 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
                 (m["snap_cost_m_s4"] / b["snap_cost_m_s4"] for b, m in both), default=float("nan")
             ),
         }
+        row["never_worse"] = not (
+            row["falls_where_base_stood"]
+            or row["episodes_with_lower_return"]
+            or row["higher_state_cost_where_both_stood"]
+            or row["higher_snap_cost_where_both_stood"]
+        )
     return out
 
 
