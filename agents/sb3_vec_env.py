@@ -11,7 +11,8 @@ N robots is one compiled call (``viscobal_env.vector_env``). The adapter gives S
 - ``infos[i]`` is the single env's info of robot i (the keys of ``info_keys`` only, if given:
   fewer keys, less per-step work); with ``step_info="ends"`` it is empty except at an episode
   end (the final info), which is all SB3's algorithms, ``VecMonitor`` and ``VecNormalize`` read
-  (``viscobal train`` uses it: 7.3 instead of 15 us per robot step at n = 8, measured). In that
+  (``viscobal train`` uses it: 6.7 instead of 16.5 us per robot step at n = 8 on the env's
+  defaults, robots falling every ~250 steps, CPU time of 4000 steps, median of 5). In that
   mode the vector env runs with its ``step_info="none"`` and hands over each ended episode's
   final and reset info as the single env's dicts (``EpisodeEnd``), with no arrays over robots
   in between;
