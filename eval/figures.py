@@ -27,7 +27,7 @@ STATE_LIMITS = (4e-4, 0.07)  # [m] Figure 6 x axis
 SNAP_LIMITS = (7.0, 1.3e5)  # [m/s^4] Figure 6 y axis
 SNAP_CLIP = 1e5
 #: Learned agents' markers, per algorithm (another algorithm gets AGENT_MARKER).
-AGENT_MARKERS = {"ppo": "P", "sac": "X", "residual-ppo": "D"}
+AGENT_MARKERS = {"ppo": "P", "sac": "X", "residual-ppo": "D", "residual-ppo-gated": "d"}
 AGENT_MARKER = "h"
 
 

@@ -170,8 +170,9 @@ CONTROLLER_LABELS = {
     "tsid-adm": "TSID-Adm",
     "tsid-flex-k": "TSID-Flex-K",
 }
-#: Display names of the trained agents' algorithms (``viscobal train ppo|sac|residual-ppo``).
-AGENT_LABELS = {"ppo": "PPO", "sac": "SAC", "residual-ppo": "Residual PPO"}
+#: Display names of the trained agents' algorithms (``viscobal train ppo|sac|residual-ppo``; the
+#: gated residual is ``viscobal train residual-ppo`` with the gate, agents/trained/README.md).
+AGENT_LABELS = {"ppo": "PPO", "sac": "SAC", "residual-ppo": "Residual PPO", "residual-ppo-gated": "Gated residual PPO"}
 
 
 def agent_label(algorithm: str) -> str:

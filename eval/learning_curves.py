@@ -91,6 +91,7 @@ ALGORITHM_TITLES = {
     "ppo": "PPO from scratch",
     "sac": "SAC from scratch",
     "residual-ppo": "residual PPO on TSID-Adm (step 0: the base controller)",
+    "residual-ppo-gated": "gated residual PPO on TSID-Adm, on its hard conditions (step 0: the base)",
 }
 
 

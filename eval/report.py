@@ -182,8 +182,8 @@ def _ratio(agent: float, controller: float) -> str:
 def _agent_goal_lines(summaries: list, optimal: set) -> list[str]:
     """Per algorithm, over the six Figure-6 cells: where every seed is stable and where a seed is on the front.
 
-    For residual PPO this is the goal beyond the paper: stable in all six cells (20 noise seeds
-    where noisy) and Pareto-optimal in at least four.
+    For residual PPO (ungated and gated) this is the goal beyond the paper: stable in all six
+    cells (20 noise seeds where noisy) and Pareto-optimal in at least four.
     """
     lines = ["Over the six Figure-6 cells:", ""]
     for algorithm in sorted({s.algorithm for s in summaries}):
@@ -199,7 +199,7 @@ def _agent_goal_lines(summaries: list, optimal: set) -> list[str]:
             f" ({', '.join(some_stable) or 'none'}); a seed on the Pareto front in {len(on_front)} of {len(mine)}"
             f" ({', '.join(on_front) or 'none'})."
         )
-        if algorithm == "residual-ppo":
+        if algorithm.startswith("residual-ppo"):  # the ungated and the gated residual
             met = len(all_stable) == len(FIGURE6_CELLS) and len(on_front) >= 4
             text += " The goal beyond the paper (stable in all six cells and on the front in at least four) is " + (
                 "met." if met else "not met."

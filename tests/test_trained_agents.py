@@ -15,7 +15,7 @@ RUNS = sorted(p.parent for p in TRAINED.glob("*/seed-*/model.zip"))
 PPO_RUNS = [run for run in RUNS if run.parent.name == "ppo"]
 #: Algorithms whose shipped agents hold the CoM within 1 cm on medium ground; SAC's stand but
 #: drift 0.1-0.8 m (README, "Learned agents"), beyond the paper's 7 cm stability bound.
-PRECISE = ("ppo", "residual-ppo")
+PRECISE = ("ppo", "residual-ppo", "residual-ppo-gated")
 
 
 def test_every_shipped_agent_has_a_card_and_its_curve():
@@ -91,12 +91,19 @@ def test_residual_vs_base_compares_on_the_same_episodes():
 
 
 TRIALS = Path(__file__).parents[1] / "agents" / "trials"
-GATED_RUNS = sorted(p.parent for p in TRIALS.glob("gated-residual-hard/seed-*/model.zip"))
+#: The gated residuals: the shipped ones (agents/trained/README.md) and the trial before them.
+GATED_RUNS = sorted(p.parent for p in TRAINED.glob("residual-ppo-gated/seed-*/model.zip")) + sorted(
+    p.parent for p in TRIALS.glob("gated-residual-hard/seed-*/model.zip")
+)
 
 
-@pytest.mark.parametrize("run", GATED_RUNS, ids=lambda p: p.name)
+def test_the_gated_residual_agents_are_shipped():
+    assert len([run for run in GATED_RUNS if run.parent.name == "residual-ppo-gated"]) == 3
+
+
+@pytest.mark.parametrize("run", GATED_RUNS, ids=lambda p: f"{p.parent.name}-{p.name}")
 def test_the_gated_residual_is_its_base_bit_for_bit_where_the_base_is_comfortable(run):
-    """agents/trials/README.md: on the paper's stiff ground (where the ungated residual topples
+    """agents/trained/README.md: on the paper's stiff ground (where the ungated residual topples
     TSID-Adm) the base's CoM error stays below the gate's 35 mm, so the agent's episode is the
     base's exactly."""
     from eval.agent_episode import run_agent_episode

@@ -86,17 +86,18 @@ VisoElasticBalanceResidual-v0: &residual
     # evaluation episodes, and like the shipped 5 % it topples TSID-Adm on stiff ground (falls
     # within 0.6 s where the base stands) and adds one fall in 30 fresh episodes.
     residual_scale: 0.05
-    # Also tried, not shipped: the gate (gate_com_error, agents/residual.py; docs/residual.md has
-    # the measurements): the residual acts only once TSID-Adm's own estimated CoM error passes
-    # 35 mm, fully from 70 mm (over 60 episodes of this distribution the base's error stayed
-    # below 31 mm in every episode it stood). 3 seeds x 300k each at 5 % and at 20 %, on the
-    # 30 fresh episodes of train.residual_vs_base the base alone would open the gate in 4 of its
-    # 5 falls (to 0.37-1 of full authority; the 5th tips over with the CoM within 35 mm) and in 1
-    # of its 25 standing episodes (to 0.3); in the other 24 the torques are the base's bit for
-    # bit. At 5 %: no fall added, none rescued, and in the standing episode with the gate open
-    # the state cost x1.003-1.08 and the snap cost x1.003-35. At 20 %: seeds 0 and 1 toppled that
-    # episode, seed 2 took its snap cost x66; none rescued. The gate keeps the residual from
-    # harming the base where the base is comfortable, but in 300k steps it learned no rescue.
+    # The gate (gate_com_error, agents/residual.py; docs/residual.md has the measurements): the
+    # residual acts only once TSID-Adm's own estimated CoM error passes 35 mm, fully from 70 mm
+    # (over 60 episodes of this distribution the base's error stayed below 31 mm in every
+    # episode it stood). On this distribution, 3 seeds x 300k each at 5 % and at 20 %: no fall
+    # rescued in 30 fresh episodes (train.residual_vs_base), and in the one standing episode
+    # with the gate open the costs rose (5 %: state x1.003-1.08, snap x1.003-35; 20 %: two seeds
+    # toppled it). Shipped instead as agents/trained/residual-ppo-gated (this entry with the
+    # --timesteps and --env-kwargs of its cards, agents/trained/README.md): the gate at 20 %
+    # authority, trained 1.5M steps on TSID-Adm's hard conditions (alpha in [0.1, 1], noise in
+    # every episode) with the reward's kernels widened to the base's own costs there
+    # (reward_widths state 20 mm, snap 3000 m/s^4: at the defaults, 5 mm and 200 m/s^4, both
+    # kernels are ~0 on that distribution, so the reward saw only survival).
     # The training distribution (issue 13; viscobal_env/randomization.py): ground stiffness
     # log-uniform over [0.01, 1] (the env's default, soft to stiff), the published sensor noise
     # in half the episodes, each noisy one with the paper's 30 Hz torque filter, the published
