@@ -158,6 +158,15 @@ class ControllerPolicy:
         self._steps[i] += 1
         return self._controllers[i].compute(meas)
 
+    def com_offset(self, i: int = 0) -> np.ndarray:
+        """c_hat - c* [m] (y, z) of sub-env i: its controller's estimated CoM at the latest step from its reference."""
+        ctrl = self._controllers[i]
+        return ctrl.estimator.latest.com - ctrl.com_ref
+
+    def com_velocity(self, i: int = 0) -> np.ndarray:
+        """c_hat' [m/s] (y, z) of sub-env i: its controller's estimated CoM velocity at the latest step (a copy)."""
+        return self._controllers[i].estimator.latest.com_vel.copy()
+
     def com_error(self, i: int = 0) -> float:
         """|c_hat - c*| [m] of sub-env i: its controller's estimated CoM at the latest step from its reference."""
         ctrl = self._controllers[i]

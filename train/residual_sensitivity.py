@@ -2,7 +2,7 @@
 
     python -m train.residual_sensitivity docs/residual.md
 
-runs three experiments on ``VisoElasticBalanceResidual-v0`` (TSID-Adm with the residual env's
+runs four experiments on ``VisoElasticBalanceResidual-v0`` (TSID-Adm with the residual env's
 ground-scheduled gain sets) and writes their tables as Markdown:
 
 1. **Constant offsets**: a residual held at +-m of one joint's torque limit for a whole 6 s
@@ -14,6 +14,13 @@ ground-scheduled gain sets) and writes their tables as Markdown:
 3. **The base's CoM error on the training distribution** (ppo.yml's residual entry, without the
    gate): per episode the largest estimated CoM error |c_hat - c*| and, for falls, that error
    0.5, 0.3 and 0.1 s before the fall.
+4. **Can a gate tell the base's recoveries from its falls?** On the hard conditions the gated
+   residual trains on (``agents/trained/residual-ppo-gated``'s card), the base alone: per
+   signal -- the estimated CoM error |c_hat - c*|, the lateral capture-point error
+   |e_y + c_hat'_y / omega| (omega = sqrt(g / 0.55 m), the CoM height) and the lateral CoM speed
+   |c_hat'_y| -- its largest value over the episodes the base stands (a gate that never opens
+   in them must open above it) and the share of the falls in which it passes that value before
+   the fall, at least 0.3 and 0.5 s before.
 
 Deterministic (fixed reset seeds); ~5 min on one core.
 """
@@ -21,6 +28,7 @@ Deterministic (fixed reset seeds); ~5 min on one core.
 from __future__ import annotations
 
 import itertools
+import json
 import sys
 from pathlib import Path
 
@@ -34,6 +42,11 @@ JOINTS = ("right hip", "right knee", "left hip", "left knee")
 SEED = 1
 N_DISTRIBUTION_EPISODES = 60
 DISTRIBUTION_SEEDS = 500  # first reset seed of experiment 3
+N_HARD_EPISODES = 100  # experiment 4, reset seeds HARD_SEEDS ...
+HARD_SEEDS = 700
+GATED_CARD = Path(__file__).parents[1] / "agents" / "trained" / "residual-ppo-gated" / "seed-0" / "card.json"
+LIP_OMEGA = (9.81 / 0.55) ** 0.5  # [1/s] the linear inverted pendulum's frequency at the CoM height
+SIGNALS = ("CoM error [mm]", "lateral capture-point error [mm]", "lateral CoM speed [mm/s]")
 
 
 def _episode(env, residual, options=None, seed=SEED) -> dict:
@@ -113,8 +126,71 @@ def base_com_errors(env_kwargs: dict) -> list[dict]:
     return rows
 
 
-def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict]) -> str:
-    """The three tables (module docstring) as a Markdown document."""
+def gate_signals(env_kwargs: dict) -> list[dict]:
+    """Experiment 4: the base alone on ``env_kwargs``'s distribution; each episode's fall and signals per 10 ms."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    env = VisoElasticBalanceResidualEnv(**{k: v for k, v in env_kwargs.items() if k != "gate_com_error"})
+    zero = np.zeros(4, dtype=np.float32)
+    rows = []
+    for seed in range(HARD_SEEDS, HARD_SEEDS + N_HARD_EPISODES):
+        env.reset(seed=seed)
+        base = env.inner.base  # the episode's base controller (the reset builds it for the ground)
+        signals = []
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, _, terminated, truncated, _ = env.step(zero)
+            error_y = float(base.com_offset()[0])
+            speed_y = float(base.com_velocity()[0])
+            signals.append((base.com_error(), abs(error_y + speed_y / LIP_OMEGA), abs(speed_y)))
+        rows.append({
+            "seed": seed, "fell": bool(terminated), "signals": np.array(signals),
+            "period_s": env.policy_period * env.control_period,
+        })  # fmt: skip
+    return rows
+
+
+def _gate_lines(rows: list[dict]) -> list[str]:
+    """Section 4 of the document (``gate_signals``'s rows)."""
+    period_s = rows[0]["period_s"]
+    stood = [r["signals"] for r in rows if not r["fell"]]
+    fell = [r["signals"] for r in rows if r["fell"]]
+    lines = [
+        "",
+        "## 4. Can a gate tell TSID-Adm's recoveries from its falls?",
+        "",
+        f"{len(rows)} episodes (reset seeds {HARD_SEEDS}-{HARD_SEEDS + len(rows) - 1}) of the hard conditions of",
+        "`agents/trained/residual-ppo-gated` (its card's distribution), the base alone, every 10 ms:",
+        f"it stood in {len(stood)} and fell in {len(fell)}. A gate that never opens where the base",
+        "stands must open above the signal's largest value there; the falls in which the signal",
+        "passes that value, and how early:",
+        "",
+        "| signal | largest where it stood | falls it passes it in | >= 0.3 s before | >= 0.5 s before |",
+        "|---|---|---|---|---|",
+    ]
+    for j, name in enumerate(SIGNALS):
+        top = max(s[:, j].max() for s in stood)
+        leads = []
+        for s in fell:
+            over = np.flatnonzero(s[:, j] > top)
+            leads.append((len(s) - over[0]) * period_s if over.size else -1.0)
+        leads = np.array(leads)
+        lines.append(
+            f"| {name} | {1e3 * top:.0f} | {np.sum(leads >= 0)}/{len(fell)} | {np.sum(leads >= 0.3)} | "
+            f"{np.sum(leads >= 0.5)} |"
+        )
+    peaks = sorted(1e3 * s[:, 0].max() for s in stood)
+    lines += [
+        "",
+        "CoM error |c_hat - c*| = |(e_y, e_z)|, capture-point error |e_y + c_hat'_y / omega|. The largest CoM",
+        f"error of each episode it stood [mm]: {', '.join(f'{p:.0f}' for p in peaks)}; the gate's 35 mm",
+        f"opens in {sum(p > 35.0 for p in peaks)} of them.",
+    ]
+    return lines
+
+
+def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict], gates: list[dict]) -> str:
+    """The four tables (module docstring) as a Markdown document."""
     lines = [
         "# How much residual TSID-Adm tolerates",
         "",
@@ -187,6 +263,7 @@ def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict]) -> st
             f"| {r['seed']} | {r['alpha']:.3f} | {'yes' if r['noise'] else 'no'} | {r['coulomb']} | "
             f"{'yes' if r['push'] else 'no'} | {r['duration_s']:.2f} | " + " | ".join(e) + " |"
         )
+    lines += _gate_lines(gates)
     return "\n".join(lines) + "\n"
 
 
@@ -198,7 +275,8 @@ def main(argv: list[str]) -> int:
     from train.hyperparameters import ALGORITHMS, load_hyperparams
 
     env_kwargs = load_hyperparams(ALGORITHMS["residual-ppo"]).env_kwargs
-    text = markdown(constant_offsets(), random_residuals(), base_com_errors(env_kwargs))
+    hard = json.loads(GATED_CARD.read_text())["env_kwargs"]
+    text = markdown(constant_offsets(), random_residuals(), base_com_errors(env_kwargs), gate_signals(hard))
     Path(argv[0]).write_text(text)
     print(f"wrote {argv[0]}")
     return 0
