@@ -168,9 +168,8 @@ class ControllerPolicy:
         return self._controllers[i].estimator.latest.com_vel.copy()
 
     def com_error(self, i: int = 0) -> float:
-        """|c_hat - c*| [m] of sub-env i: its controller's estimated CoM at the latest step from its reference."""
-        ctrl = self._controllers[i]
-        error = ctrl.estimator.latest.com - ctrl.com_ref
+        """|c_hat - c*| [m] of sub-env i: the norm of ``com_offset``."""
+        error = self.com_offset(i)
         return math.hypot(error[0], error[1])
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -126,8 +127,12 @@ def base_com_errors(env_kwargs: dict) -> list[dict]:
     return rows
 
 
-def gate_signals(env_kwargs: dict) -> list[dict]:
-    """Experiment 4: the base alone on ``env_kwargs``'s distribution; each episode's fall and signals per 10 ms."""
+def gate_signals(env_kwargs: dict) -> dict:
+    """Experiment 4: the base alone on ``env_kwargs``'s distribution (its gate removed).
+
+    Returns the policy period [s], the gate's e_on [m] of ``env_kwargs`` and per episode its
+    fall and the three signals (``SIGNALS``, in m and m/s) at the end of every policy period.
+    """
     from agents.residual import VisoElasticBalanceResidualEnv
 
     env = VisoElasticBalanceResidualEnv(**{k: v for k, v in env_kwargs.items() if k != "gate_com_error"})
@@ -140,19 +145,17 @@ def gate_signals(env_kwargs: dict) -> list[dict]:
         terminated = truncated = False
         while not (terminated or truncated):
             _, _, terminated, truncated, _ = env.step(zero)
-            error_y = float(base.com_offset()[0])
+            offset = base.com_offset()
             speed_y = float(base.com_velocity()[0])
-            signals.append((base.com_error(), abs(error_y + speed_y / LIP_OMEGA), abs(speed_y)))
-        rows.append({
-            "seed": seed, "fell": bool(terminated), "signals": np.array(signals),
-            "period_s": env.policy_period * env.control_period,
-        })  # fmt: skip
-    return rows
+            signals.append((math.hypot(offset[0], offset[1]), abs(offset[0] + speed_y / LIP_OMEGA), abs(speed_y)))
+        rows.append({"seed": seed, "fell": bool(terminated), "signals": np.array(signals)})
+    period_s = env.policy_period * env.control_period
+    return {"period_s": period_s, "gate_on_m": env_kwargs["gate_com_error"][0], "episodes": rows}
 
 
-def _gate_lines(rows: list[dict]) -> list[str]:
-    """Section 4 of the document (``gate_signals``'s rows)."""
-    period_s = rows[0]["period_s"]
+def _gate_lines(gates: dict) -> list[str]:
+    """Section 4 of the document (``gate_signals``'s result)."""
+    period_s, rows = gates["period_s"], gates["episodes"]
     stood = [r["signals"] for r in rows if not r["fell"]]
     fell = [r["signals"] for r in rows if r["fell"]]
     lines = [
@@ -180,16 +183,17 @@ def _gate_lines(rows: list[dict]) -> list[str]:
             f"{np.sum(leads >= 0.5)} |"
         )
     peaks = sorted(1e3 * s[:, 0].max() for s in stood)
+    e_on_mm = 1e3 * gates["gate_on_m"]
     lines += [
         "",
         "CoM error |c_hat - c*| = |(e_y, e_z)|, capture-point error |e_y + c_hat'_y / omega|. The largest CoM",
-        f"error of each episode it stood [mm]: {', '.join(f'{p:.0f}' for p in peaks)}; the gate's 35 mm",
-        f"opens in {sum(p > 35.0 for p in peaks)} of them.",
+        f"error of each episode it stood [mm]: {', '.join(f'{p:.0f}' for p in peaks)}; the gate's {e_on_mm:.0f} mm",
+        f"opens in {sum(p > e_on_mm for p in peaks)} of them.",
     ]
     return lines
 
 
-def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict], gates: list[dict]) -> str:
+def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict], gates: dict) -> str:
     """The four tables (module docstring) as a Markdown document."""
     lines = [
         "# How much residual TSID-Adm tolerates",
