@@ -26,6 +26,12 @@ of training): an evaluation row, a checkpoint and a saved model of the same step
 therefore the same policy, and ``timesteps`` is the exact count (a rollout boundary at or just
 past the multiple: PPO collects n_steps x n_envs per rollout, SAC train_freq x n_envs).
 
+``ResidualWarmStart`` is the residual-RL start of Silver et al. (2018, "Residual Policy
+Learning") for SB3's PPO: the action head zeroed, so that the first policy is the base controller
+exactly, and a critic-only phase in which the updates fit the value function while the actor
+stays frozen. A hyperparameter file names it under the zoo's ``callback`` key, so rl_zoo3 runs
+it too.
+
 ``RunCheckpointCallback`` is SB3's ``CheckpointCallback`` (model, ``VecNormalize`` statistics,
 replay buffer) due every ``save_freq`` total timesteps, so checkpoint names
 (``model_<N>_steps.zip``) continue across ``--resume``; only the newest replay buffer is kept.
@@ -40,9 +46,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 
 from agents.loader import LearnedPolicy, ObservationNormalizer
+from viscobal_env.errors import ConfigError
 
 #: Reset seed of evaluation episode j: EVAL_SEED_BASE + j (disjoint from the training envs' seeds).
 EVAL_SEED_BASE = 2**62
@@ -194,6 +202,91 @@ class CostEvalCallback(BaseCallback):
                 flush=True,
             )
         return row
+
+
+class ResidualWarmStart(BaseCallback):
+    """Start a residual policy at exactly zero and train its critic alone for a while.
+
+    Without it, the first PPO updates use the advantages of a critic that knows nothing yet and
+    move the mean residual away from zero: the shipped gated residual's evaluation return fell
+    below its base's in 5 of the 10 fixed episodes after 100k steps, in every seed
+    (``agents/trained/residual-ppo-gated/*/eval.jsonl``).
+
+    Args:
+        critic_only_steps: total environment steps from the start of training during which the
+            actor (``mlp_extractor.policy_net``, ``action_net``, ``log_std``) gets no gradient:
+            every update whose rollout ends at or before this step count fits the value function
+            alone; >= 0 (0: none).
+        zero_action_head: set the action head's weights and bias to 0 when a run starts from
+            step 0 (a resumed run keeps its weights), so that the mean action is exactly 0: a
+            residual env then runs its base controller bit for bit under deterministic actions.
+
+    Logs ``train/actor_frozen`` (1 during the critic-only phase, else 0) at each update.
+    Requires an actor-critic policy whose actor and critic share no trainable parameter (SB3's
+    ``MlpPolicy``: ``net_arch`` with separate ``pi`` and ``vf``, a parameter-free features
+    extractor); anything else raises ``ConfigError`` when training starts.
+    """
+
+    def __init__(self, critic_only_steps: int = 100_000, zero_action_head: bool = True, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if (
+            isinstance(critic_only_steps, bool)
+            or not isinstance(critic_only_steps, (int, float))
+            or not critic_only_steps >= 0
+            or critic_only_steps != int(critic_only_steps)
+        ):  # YAML's 1e5 is a float: whole numbers are accepted
+            raise ConfigError(
+                f"ResidualWarmStart critic_only_steps must be an integer >= 0 (environment steps), "
+                f"got {critic_only_steps!r}"
+            )
+        if not isinstance(zero_action_head, bool):
+            raise ConfigError(f"ResidualWarmStart zero_action_head must be true or false, got {zero_action_head!r}")
+        self.critic_only_steps = int(critic_only_steps)
+        self.zero_action_head = zero_action_head
+
+    def _actor_parameters(self) -> list:
+        policy = self.model.policy
+        needed = ("mlp_extractor", "action_net", "value_net", "features_extractor")
+        if not all(hasattr(policy, name) for name in needed):
+            raise ConfigError(
+                f"ResidualWarmStart needs an actor-critic policy ({needed}), got {type(policy).__name__}"
+            )
+        shared = [p for p in policy.features_extractor.parameters() if p.requires_grad]
+        if shared and getattr(policy, "share_features_extractor", True):
+            raise ConfigError(
+                "ResidualWarmStart needs an actor and a critic that share no trainable parameter; "
+                f"{type(policy.features_extractor).__name__} has {len(shared)} shared tensors"
+            )
+        actor = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+        if isinstance(getattr(policy, "log_std", None), torch.nn.Parameter):
+            actor.append(policy.log_std)
+        if not getattr(policy, "share_features_extractor", True):
+            actor.extend(policy.pi_features_extractor.parameters())
+        return actor
+
+    def _on_training_start(self) -> None:
+        self._actor = self._actor_parameters()
+        if self.zero_action_head and self.model.num_timesteps == 0:
+            with torch.no_grad():
+                for tensor in self.model.policy.action_net.parameters():
+                    tensor.zero_()
+        self._set_frozen()
+
+    def _set_frozen(self) -> None:
+        frozen = self.model.num_timesteps <= self.critic_only_steps  # the rollout just collected lies within
+        for tensor in self._actor:
+            tensor.requires_grad_(not frozen)
+        self.logger.record("train/actor_frozen", int(frozen))
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self._set_frozen()  # the update that follows uses the rollout just collected
+
+    def _on_training_end(self) -> None:
+        for tensor in self._actor:
+            tensor.requires_grad_(True)
 
 
 class RunCheckpointCallback(CheckpointCallback):

@@ -15,10 +15,13 @@ the ``default`` entry if the id has none (rl_zoo3's rule). Entry keys, as in the
   code: use files you trust);
 - ``env_kwargs``: env keyword arguments (replaced as a whole by ``--env-kwargs``, as in the zoo);
 - ``env_wrapper``: a dotted path of a ``gym.Wrapper``, or a list of paths / {path: kwargs};
+- ``callback``: a dotted path of an SB3 ``BaseCallback``, or a list of paths / {path: kwargs}
+  (e.g. ``train.callbacks.ResidualWarmStart``), built anew for each run and run before
+  ``viscobal train``'s own evaluation and checkpoint callbacks;
 - ``train_freq`` as a list becomes a tuple;
 - every other key is an argument of the algorithm's constructor (checked against its signature).
 
-The zoo's ``frame_stack``, ``vec_env_wrapper`` and ``callback`` keys are not supported here and
+The zoo's ``frame_stack`` and ``vec_env_wrapper`` keys are not supported here and
 raise ``ConfigError``. The shipped files are ``train/hyperparams/{ppo,sac}.yml``.
 """
 
@@ -39,7 +42,7 @@ from viscobal_env import ENV_ID, RESIDUAL_ENV_ID
 from viscobal_env.errors import ConfigError
 
 #: Keys of the zoo's format that ``viscobal train`` does not implement.
-UNSUPPORTED_KEYS = ("frame_stack", "vec_env_wrapper", "callback")
+UNSUPPORTED_KEYS = ("frame_stack", "vec_env_wrapper")
 _SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
 _PYTHON_KEYS = ("policy_kwargs", "replay_buffer_kwargs", "monitor_kwargs")
 
@@ -90,6 +93,7 @@ class Hyperparams:
         env_kwargs: the entry's ``env_kwargs`` ({} if none).
         monitor_kwargs: keyword arguments of SB3's ``Monitor``.
         env_wrapper: a callable env -> wrapped env, or None.
+        callbacks: the entry's ``callback`` as (class, kwargs) pairs; ``make_callbacks`` builds them.
         model_kwargs: the algorithm's constructor arguments, ``policy`` included.
     """
 
@@ -102,7 +106,12 @@ class Hyperparams:
     env_kwargs: dict[str, Any]
     monitor_kwargs: dict[str, Any]
     env_wrapper: Callable | None
+    callbacks: tuple[tuple[type, dict[str, Any]], ...]
     model_kwargs: dict[str, Any]
+
+    def make_callbacks(self) -> list:
+        """New instances of the entry's callbacks, in the file's order."""
+        return [callback(**kwargs) for callback, kwargs in self.callbacks]
 
 
 def _python_value(path: Path, key: str, value):
@@ -147,21 +156,45 @@ def _wrap(env, wrappers: tuple):
     return env
 
 
-def _env_wrapper(path: Path, value) -> Callable | None:
-    """The zoo's ``env_wrapper``: a dotted path, or a list of paths and {path: kwargs}; picklable."""
+def _imported_items(path: Path, key: str, value) -> tuple[tuple[Any, dict[str, Any]], ...]:
+    """The zoo's list form of ``env_wrapper`` and ``callback``: a dotted path, or a list of paths
+    and {path: kwargs}, as (imported object, kwargs) pairs."""
     if value is None:
-        return None
+        return ()
     items = value if isinstance(value, list) else [value]
-    wrappers = []
+    imported = []
     for item in items:
         if isinstance(item, dict) and len(item) == 1:
             ((dotted, kwargs),) = item.items()
         elif isinstance(item, str):
             dotted, kwargs = item, {}
         else:
-            raise ConfigError(f"{path}: env_wrapper items must be dotted paths or {{path: kwargs}}, got {item!r}")
-        wrappers.append((_import(path, "env_wrapper", dotted), dict(kwargs or {})))
-    return functools.partial(_wrap, wrappers=tuple(wrappers))
+            raise ConfigError(f"{path}: {key} items must be dotted paths or {{path: kwargs}}, got {item!r}")
+        if kwargs is not None and not isinstance(kwargs, dict):
+            raise ConfigError(f"{path}: {key} {dotted!r} needs a mapping of keyword arguments, got {kwargs!r}")
+        imported.append((_import(path, key, dotted), dict(kwargs or {})))
+    return tuple(imported)
+
+
+def _env_wrapper(path: Path, value) -> Callable | None:
+    """The zoo's ``env_wrapper`` as one picklable callable env -> wrapped env, or None."""
+    wrappers = _imported_items(path, "env_wrapper", value)
+    return functools.partial(_wrap, wrappers=wrappers) if wrappers else None
+
+
+def _callbacks(path: Path, value) -> tuple[tuple[type, dict[str, Any]], ...]:
+    """The zoo's ``callback`` as (BaseCallback subclass, kwargs) pairs, each built once to check its kwargs."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    callbacks = _imported_items(path, "callback", value)
+    for callback, kwargs in callbacks:
+        if not (isinstance(callback, type) and issubclass(callback, BaseCallback)):
+            raise ConfigError(f"{path}: callback {callback!r} is not a stable_baselines3 BaseCallback class")
+        try:
+            callback(**kwargs)
+        except TypeError as exc:
+            raise ConfigError(f"{path}: callback {callback.__name__} does not take {kwargs!r}: {exc}") from None
+    return callbacks
 
 
 def _check_model_kwargs(path: Path, algorithm: Algorithm, kwargs: dict[str, Any]) -> None:
@@ -243,6 +276,7 @@ def load_hyperparams(
     monitor_kwargs = raw.pop("monitor_kwargs", {})
     env_kwargs = raw.pop("env_kwargs", None) or {}
     env_wrapper = _env_wrapper(path, raw.pop("env_wrapper", None))
+    callbacks = _callbacks(path, raw.pop("callback", None))
     _check_model_kwargs(path, algorithm, raw)
     return Hyperparams(
         path=path,
@@ -254,6 +288,7 @@ def load_hyperparams(
         env_kwargs=dict(env_kwargs),
         monitor_kwargs=dict(monitor_kwargs),
         env_wrapper=env_wrapper,
+        callbacks=callbacks,
         model_kwargs=raw,
     )
 

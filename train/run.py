@@ -485,7 +485,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
     try:
         model.learn(
             plan.timesteps - model.num_timesteps,
-            callback=[checkpoints, evaluation],
+            callback=[*plan.hyperparams.make_callbacks(), checkpoints, evaluation],  # the file's first (zoo order)
             reset_num_timesteps=False,
             progress_bar=plan.config.progress_bar,
         )
