@@ -248,9 +248,7 @@ class ResidualWarmStart(BaseCallback):
         policy = self.model.policy
         needed = ("mlp_extractor", "action_net", "value_net", "features_extractor")
         if not all(hasattr(policy, name) for name in needed):
-            raise ConfigError(
-                f"ResidualWarmStart needs an actor-critic policy ({needed}), got {type(policy).__name__}"
-            )
+            raise ConfigError(f"ResidualWarmStart needs an actor-critic policy ({needed}), got {type(policy).__name__}")
         shared = [p for p in policy.features_extractor.parameters() if p.requires_grad]
         if shared and getattr(policy, "share_features_extractor", True):
             raise ConfigError(

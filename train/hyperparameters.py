@@ -157,8 +157,10 @@ def _wrap(env, wrappers: tuple):
 
 
 def _imported_items(path: Path, key: str, value) -> tuple[tuple[Any, dict[str, Any]], ...]:
-    """The zoo's list form of ``env_wrapper`` and ``callback``: a dotted path, or a list of paths
-    and {path: kwargs}, as (imported object, kwargs) pairs."""
+    """(imported object, kwargs) pairs of the zoo's list form of ``env_wrapper`` and ``callback``.
+
+    The value is a dotted path, or a list of dotted paths and {path: kwargs}.
+    """
     if value is None:
         return ()
     items = value if isinstance(value, list) else [value]
