@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -14,12 +15,14 @@ import torch
 
 import viscobal_env
 from viscobal.cli import build_parser, main
+from viscobal_env.errors import ConfigError
 
 torch.set_num_threads(1)
 
 from agents.loader import LearnedPolicy, load_agent  # noqa: E402  (after the thread setting)
-from train.callbacks import EVAL_SEED_BASE, run_episodes, summarize  # noqa: E402
+from train.callbacks import EVAL_SEED_BASE, ResidualWarmStart, run_episodes, summarize  # noqa: E402
 from train.hyperparameters import ALGORITHMS, load_hyperparams, read_entry, sha256_of, shipped_file  # noqa: E402
+from train.residual_vs_base import ZeroResidual  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
 EPISODE_STEPS = 200
@@ -155,13 +158,67 @@ def test_batched_env_trains_as_a_dummy_vec_env_of_single_envs(ppo_run, tmp_path)
 
 
 def test_residual_ppo_smoke(tmp_path):
-    args = [*TINY_PPO, "--params", "n_epochs=1", "--eval-freq", "0", "--eval-episodes", "1"]
+    warm_start = 'callback=[{"train.callbacks.ResidualWarmStart": {"critic_only_steps": 1024}}]'
+    args = [*TINY_PPO, "--params", "n_epochs=1", warm_start, "--eval-freq", "0", "--eval-episodes", "1"]
     assert _train(tmp_path, *args, algo="residual-ppo", timesteps=1024) == 0
     run_dir = tmp_path / "residual-ppo" / "seed-0"
     policy = load_agent(run_dir)
     assert policy.env_id == viscobal_env.RESIDUAL_ENV_ID and policy.card["total_timesteps"] == 1024
+    assert policy.card["hyperparams"]["entry"]["callback"] == json.loads(warm_start.partition("=")[2])
     rows = _eval_rows(run_dir)
     assert [r["timesteps"] for r in rows] == [0, 1024] and rows[0]["mean_snap_cost_m_s4"] > 0
+    # zeroed head, actor frozen throughout: both evaluations are the base controller's, bit for bit
+    assert rows[1]["episodes"] == rows[0]["episodes"]
+    base = run_episodes(ZeroResidual(), gym.make(viscobal_env.RESIDUAL_ENV_ID, **policy.env_kwargs), [EVAL_SEED_BASE])
+    assert rows[0]["episodes"][0]["return"] == base[0]["return"]
+
+
+def _pendulum_ppo(seed: int = 0):
+    from stable_baselines3 import PPO
+
+    return PPO("MlpPolicy", gym.make("Pendulum-v1"), n_steps=64, batch_size=32, n_epochs=2, seed=seed,
+               device="cpu", policy_kwargs={"net_arch": {"pi": [16], "vf": [16]}})  # fmt: skip
+
+
+def _actor_and_critic(model) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    policy = model.policy
+    actor = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(), policy.log_std]
+    critic = [*policy.mlp_extractor.value_net.parameters(), *policy.value_net.parameters()]
+    return [p.detach().clone() for p in actor], [p.detach().clone() for p in critic]
+
+
+def test_residual_warm_start_zeroes_the_mean_action_and_trains_the_critic_alone_first():
+    model = _pendulum_ppo()
+    actor_before, critic_before = _actor_and_critic(model)
+    model.learn(128, callback=ResidualWarmStart(critic_only_steps=128))  # two updates, both critic-only
+    actor, critic = _actor_and_critic(model)
+    assert all(torch.equal(p, torch.zeros_like(p)) for p in actor[2:4])  # the action head
+    assert all(
+        torch.equal(a, b) for a, b in zip(actor_before[:2] + actor_before[4:], actor[:2] + actor[4:], strict=True)
+    )
+    assert not all(torch.equal(a, b) for a, b in zip(critic_before, critic, strict=True))
+    observation, _ = gym.make("Pendulum-v1").reset(seed=1)
+    assert model.predict(observation, deterministic=True)[0].tolist() == [0.0]
+    # a continued run is not zeroed again, and past the critic-only steps the actor learns
+    model.learn(64, callback=ResidualWarmStart(critic_only_steps=128), reset_num_timesteps=False)
+    assert not all(torch.equal(a, b) for a, b in zip(actor, _actor_and_critic(model)[0], strict=True))
+    assert all(p.requires_grad for p in model.policy.parameters())
+
+
+def test_callback_key_builds_fresh_callbacks_and_names_bad_ones():
+    given = {"callback": [{"train.callbacks.ResidualWarmStart": {"critic_only_steps": 1e5}}]}
+    hp = load_hyperparams(ALGORITHMS["residual-ppo"], overrides=given)
+    first, second = hp.make_callbacks()[0], hp.make_callbacks()[0]
+    assert isinstance(first, ResidualWarmStart) and first is not second and first.critic_only_steps == 100_000
+    assert "callback" not in hp.model_kwargs and hp.entry["callback"] == given["callback"]
+    for callback, message in (
+        ("train.callbacks.EVAL_SEED_BASE", "is not a stable_baselines3 BaseCallback class"),
+        ({"train.callbacks.ResidualWarmStart": {"steps": 1}}, "callback ResidualWarmStart does not take {'steps': 1}"),
+        ({"train.callbacks.ResidualWarmStart": {"critic_only_steps": -1}}, "critic_only_steps must be an integer >= 0"),
+        ("train.callbacks.NoSuchCallback", "callback 'train.callbacks.NoSuchCallback' cannot be imported"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            load_hyperparams(ALGORITHMS["residual-ppo"], overrides={"callback": callback})
 
 
 def test_sac_checkpoints_keep_the_newest_replay_buffer_and_resume(tmp_path):
