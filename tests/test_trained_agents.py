@@ -1,5 +1,6 @@
 """The agents shipped in agents/trained load on a fresh clone and act like their cards say."""
 
+import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -87,7 +88,17 @@ def test_residual_vs_base_compares_on_the_same_episodes():
     assert 0 <= mine["falls_where_base_stood"] <= 2 and 0 <= mine["episodes_with_lower_return"] <= 2
     counts = ("falls_where_base_stood", "episodes_with_lower_return", "higher_state_cost_where_both_stood",
               "higher_snap_cost_where_both_stood")  # fmt: skip
-    assert mine["never_worse"] is (sum(mine[key] for key in counts) == 0)
+    assert mine["never_worse"] is (sum(mine[key] for key in counts) == 0) is (mine["worse_episodes"] == [])
+    worse_returns = [e for e in mine["worse_episodes"] if "lower return" in e["why"]]
+    assert len(worse_returns) == mine["episodes_with_lower_return"]
+    assert all(e["agent"]["return"] < e["base"]["return"] for e in worse_returns)
+    curve = mine["learning_curve"]
+    rows = (RESIDUAL_RUNS[0] / "eval.jsonl").read_text().splitlines()
+    assert [c["timesteps"] for c in curve["evaluations"]] == [json.loads(r)["timesteps"] for r in rows]
+    assert curve["curve_never_below_base"] is all(
+        c["fall_rate"] <= curve["base_fall_rate"] and c["mean_return"] >= curve["base_mean_return"]
+        for c in curve["evaluations"]
+    )
 
 
 TRIALS = Path(__file__).parents[1] / "agents" / "trials"

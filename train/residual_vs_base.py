@@ -12,8 +12,16 @@ reverse), those where its return is lower, those where its gate opened (a gated 
 elsewhere it is the base bit for bit), and, over the episodes both stood, how many have a higher
 state or snap cost and the largest ratio of each to the base's. ``never_worse`` is the verdict
 of that check, episode by episode: no fall where the base stood, no lower return, and, where
-both stood, neither cost higher than the base's. This is the check behind "never worse than its
-base" in README.md.
+both stood, neither cost higher than the base's; ``worse_episodes`` lists the episodes that
+break it, each with both outcomes. This is the check behind "never worse than its base" in
+README.md.
+
+``learning_curve`` reads the same question along training: each evaluation of the run's
+``eval.jsonl`` (its fixed evaluation episodes, ``train.callbacks``) against the base alone on
+those episodes (recomputed here, with the card's env settings): the fall rates, the mean
+returns, and the evaluation episodes with a lower return or a fall where the base stood.
+``curve_never_below_base`` holds if no evaluation has a higher fall rate or a lower mean return
+than the base's.
 """
 
 from __future__ import annotations
@@ -41,6 +49,57 @@ def summary(episodes: list[dict]) -> dict:
         "mean_return": float(np.mean([e["return"] for e in episodes])),
         "mean_state_cost_m": float(np.mean([e["state_cost_m"] for e in stood])) if stood else float("nan"),
         "median_snap_cost_m_s4": float(np.median([e["snap_cost_m_s4"] for e in stood])) if stood else float("nan"),
+    }
+
+
+def _outcome(episode: dict) -> dict:
+    keys = ("return", "length", "terminated", "state_cost_m", "snap_cost_m_s4", "residual_gate_max")
+    return {key: episode[key] for key in keys}
+
+
+def _worse(base: dict, mine: dict) -> list[str]:
+    """How ``mine`` is worse than ``base`` on one episode (empty: not worse)."""
+    why = []
+    if mine["terminated"] and not base["terminated"]:
+        why.append("fell where the base stood")
+    if mine["return"] < base["return"]:
+        why.append("lower return")
+    if not (base["terminated"] or mine["terminated"]):
+        if mine["state_cost_m"] > base["state_cost_m"]:
+            why.append("higher state cost")
+        if mine["snap_cost_m_s4"] > base["snap_cost_m_s4"]:
+            why.append("higher snap cost")
+    return why
+
+
+def curve_against_base(run_dir: str | Path, agent) -> dict:
+    """The run's evaluations along training against the base alone on the same episodes (module docstring)."""
+    import gymnasium as gym
+
+    from train.callbacks import run_episodes
+
+    rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines()]
+    env = gym.make(agent.env_id, **agent.env_kwargs)
+    base = run_episodes(ZeroResidual(), env, [e["seed"] for e in rows[0]["episodes"]])
+    base_falls = float(np.mean([e["terminated"] for e in base]))
+    base_return = float(np.mean([e["return"] for e in base]))
+    curve = []
+    for row in rows:
+        pairs = list(zip(base, row["episodes"], strict=True))
+        curve.append(
+            {
+                "timesteps": row["timesteps"],
+                "fall_rate": row["fall_rate"],
+                "mean_return": row["mean_reward"],
+                "episodes_with_lower_return": sum(m["return"] < b["return"] for b, m in pairs),
+                "falls_where_base_stood": sum(m["terminated"] and not b["terminated"] for b, m in pairs),
+            }
+        )
+    return {
+        "base_fall_rate": base_falls,
+        "base_mean_return": base_return,
+        "evaluations": curve,
+        "curve_never_below_base": all(c["fall_rate"] <= base_falls and c["mean_return"] >= base_return for c in curve),
     }
 
 
@@ -83,12 +142,14 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
                 (m["snap_cost_m_s4"] / b["snap_cost_m_s4"] for b, m in both), default=float("nan")
             ),
         }
-        row["never_worse"] = not (
-            row["falls_where_base_stood"]
-            or row["episodes_with_lower_return"]
-            or row["higher_state_cost_where_both_stood"]
-            or row["higher_snap_cost_where_both_stood"]
-        )
+        row["worse_episodes"] = [
+            {"seed": b["seed"], "why": why, "base": _outcome(b), "agent": _outcome(m)}
+            for b, m in pairs
+            if (why := _worse(b, m))
+        ]
+        row["never_worse"] = not row["worse_episodes"]
+        if (Path(run_dir) / "eval.jsonl").is_file():
+            row["learning_curve"] = curve_against_base(run_dir, agent)
     return out
 
 
