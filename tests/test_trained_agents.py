@@ -130,3 +130,14 @@ def test_the_gated_residual_is_its_base_bit_for_bit_where_the_base_is_comfortabl
         gated = run_agent_episode(agent, SCENARIOS[scenario], seed=0, duration=1.0)
         assert alone.outcome == gated.outcome == "completed"
         assert (gated.state_cost, gated.snap_cost) == (alone.state_cost, alone.snap_cost)
+
+
+def test_every_shipped_agent_file_is_package_data():
+    """A non-editable install carries the agents that ``viscobal reproduce --agents`` scores."""
+    import tomllib
+
+    root = Path(__file__).parents[1]
+    globs = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["agents"]
+    packaged = {path for pattern in globs for path in (root / "agents").glob(pattern)}
+    shipped = {path for path in TRAINED.rglob("*") if path.is_file()}
+    assert shipped and shipped == packaged
