@@ -92,6 +92,7 @@ def test_residual_vs_base_compares_on_the_same_episodes():
     worse_returns = [e for e in mine["worse_episodes"] if "lower return" in e["why"]]
     assert len(worse_returns) == mine["episodes_with_lower_return"]
     assert all(e["agent"]["return"] < e["base"]["return"] for e in worse_returns)
+    assert mine["paired"]["return_difference"]["n"] == 2
     curve = mine["learning_curve"]
     rows = (RESIDUAL_RUNS[0] / "eval.jsonl").read_text().splitlines()
     assert [c["timesteps"] for c in curve["evaluations"]] == [json.loads(r)["timesteps"] for r in rows]
@@ -141,3 +142,24 @@ def test_every_shipped_agent_file_is_package_data():
     packaged = {path for pattern in globs for path in (root / "agents").glob(pattern)}
     shipped = {path for path in TRAINED.rglob("*") if path.is_file()}
     assert shipped and shipped == packaged
+
+
+def test_paired_interval_brackets_the_mean_and_flags_only_a_consistent_difference():
+    from train.residual_vs_base import paired, paired_interval
+
+    rng = np.random.default_rng(5)
+    noise = rng.normal(0.0, 1.0, 200)
+    centred, shifted = paired_interval(noise - noise.mean()), paired_interval(noise - noise.mean() - 1.0)
+    assert centred["low"] < 0.0 < centred["high"] and shifted["high"] < 0.0
+    assert centred["high"] - centred["low"] == pytest.approx(2 * 1.96 / np.sqrt(200), rel=0.15)  # ~ 2 z sigma/sqrt(n)
+    assert paired_interval([]) == {"n": 0, "mean": None, "low": None, "high": None}
+
+    def episode(ret, fell, state=0.01, snap=100.0):
+        return {"return": ret, "terminated": fell, "state_cost_m": state, "snap_cost_m_s4": snap}
+
+    base = [episode(100.0 + k, False) for k in range(20)]
+    smoother = [episode(100.0 + k, False, snap=90.0 + (k % 3)) for k in range(20)]  # same return, less snap
+    verdict = paired(list(zip(base, smoother, strict=True)))
+    assert verdict["worse_beyond_noise"] == [] and verdict["snap_cost_ratio_where_both_stood"]["high"] < 1.0
+    rougher = [episode(99.0 + k, False, snap=110.0 + (k % 3)) for k in range(20)]
+    assert paired(list(zip(base, rougher, strict=True)))["worse_beyond_noise"] == ["return", "snap_cost"]

@@ -16,6 +16,14 @@ both stood, neither cost higher than the base's; ``worse_episodes`` lists the ep
 break it, each with both outcomes. This is the check behind "never worse than its base" in
 README.md.
 
+``paired`` asks the same of the episode set rather than of each episode: the agent-minus-base
+difference per episode, its mean and a 95 % paired bootstrap interval (percentile, 10,000
+resamples of the episodes from a fixed seed): the return over all episodes, the fall indicator
+over all episodes, and, where both stood, log(agent cost / base cost) for the state and the snap
+cost (reported as the geometric-mean ratio and its interval). ``worse_beyond_noise`` names the
+measures whose whole interval lies on the worse side (lower return; more falls; a cost ratio
+above 1).
+
 ``learning_curve`` reads the same question along training: each evaluation of the run's
 ``eval.jsonl`` (its fixed evaluation episodes, ``train.callbacks``) against the base alone on
 those episodes (recomputed here, with the card's env settings): the fall rates, the mean
@@ -72,6 +80,53 @@ def _worse(base: dict, mine: dict) -> list[str]:
     return why
 
 
+#: Resamples and seed of the paired bootstrap (module docstring).
+BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 10_000, 0
+
+
+def paired_interval(differences) -> dict:
+    """Mean of per-episode differences and its 95 % percentile bootstrap interval (None if empty)."""
+    d = np.asarray(differences, dtype=float)
+    if d.size == 0:
+        return {"n": 0, "mean": None, "low": None, "high": None}
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    means = d[rng.integers(0, d.size, size=(BOOTSTRAP_RESAMPLES, d.size))].mean(axis=1)
+    low, high = np.quantile(means, [0.025, 0.975])
+    return {"n": int(d.size), "mean": float(d.mean()), "low": float(low), "high": float(high)}
+
+
+def _ratio(interval: dict) -> dict:
+    """A paired interval of log ratios as geometric-mean ratios."""
+    if interval["n"] == 0:
+        return interval
+    return {"n": interval["n"], **{k: float(np.exp(interval[k])) for k in ("mean", "low", "high")}}
+
+
+def paired(pairs: list[tuple[dict, dict]]) -> dict:
+    """The paired measures of the module docstring over (base, agent) episode pairs."""
+    both = [(b, m) for b, m in pairs if not (b["terminated"] or m["terminated"])]
+    out = {
+        "return_difference": paired_interval([m["return"] - b["return"] for b, m in pairs]),
+        "fall_difference": paired_interval([float(m["terminated"]) - float(b["terminated"]) for b, m in pairs]),
+        "state_cost_ratio_where_both_stood": _ratio(
+            paired_interval([np.log(m["state_cost_m"] / b["state_cost_m"]) for b, m in both])
+        ),
+        "snap_cost_ratio_where_both_stood": _ratio(
+            paired_interval([np.log(m["snap_cost_m_s4"] / b["snap_cost_m_s4"]) for b, m in both])
+        ),
+    }
+    worse = []
+    if out["return_difference"]["high"] is not None and out["return_difference"]["high"] < 0.0:
+        worse.append("return")
+    if out["fall_difference"]["low"] is not None and out["fall_difference"]["low"] > 0.0:
+        worse.append("falls")
+    for name in ("state_cost_ratio_where_both_stood", "snap_cost_ratio_where_both_stood"):
+        if out[name]["low"] is not None and out[name]["low"] > 1.0:
+            worse.append(name.partition("_ratio")[0])
+    out["worse_beyond_noise"] = worse
+    return out
+
+
 def curve_against_base(run_dir: str | Path, agent) -> dict:
     """The run's evaluations along training against the base alone on the same episodes (module docstring)."""
     import gymnasium as gym
@@ -93,6 +148,7 @@ def curve_against_base(run_dir: str | Path, agent) -> dict:
                 "mean_return": row["mean_reward"],
                 "episodes_with_lower_return": sum(m["return"] < b["return"] for b, m in pairs),
                 "falls_where_base_stood": sum(m["terminated"] and not b["terminated"] for b, m in pairs),
+                "return_difference": paired_interval([m["return"] - b["return"] for b, m in pairs]),
             }
         )
     return {
@@ -148,6 +204,7 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
             if (why := _worse(b, m))
         ]
         row["never_worse"] = not row["worse_episodes"]
+        row["paired"] = paired(pairs)
         if (Path(run_dir) / "eval.jsonl").is_file():
             row["learning_curve"] = curve_against_base(run_dir, agent)
     return out
