@@ -1,10 +1,12 @@
-"""Learning curves from training logs: timesteps vs the paper's costs and the fall rate.
+"""Learning curves from training logs: timesteps vs the paper's costs, the fall rate and the return.
 
 Each run directory of ``viscobal train`` holds ``eval.jsonl``: one row per evaluation (fixed
 seeds, deterministic actions) with ``timesteps``, ``mean_state_cost_m`` (over the episodes
-that stood), ``mean_snap_cost_m_s4`` and ``fall_rate``. For one algorithm, the runs of every
-training seed are drawn together: the mean over seeds and, with two or more seeds, the 95 %
-t-interval of that mean at each evaluation step. Every seed given is drawn; none is dropped.
+that stood), ``mean_snap_cost_m_s4``, ``fall_rate`` and ``mean_reward`` (the mean return). For
+one algorithm, the runs of every training seed are drawn together: the mean over seeds and,
+with two or more seeds, the 95 % t-interval of that mean at each evaluation step. Every seed
+given is drawn; none is dropped. A ``reference`` (e.g. a residual's base controller alone on
+the same evaluation episodes) is drawn as a dashed horizontal line in each panel it has a value for.
 """
 
 from __future__ import annotations
@@ -22,10 +24,12 @@ from scipy import stats  # noqa: E402
 
 from eval.grid import agent_label  # noqa: E402
 
+#: (eval.jsonl key, axis label, log scale, upper bound of the quantity or None)
 PANELS = (
-    ("mean_state_cost_m", "state cost [m]", True),
-    ("mean_snap_cost_m_s4", "snap cost [m/s$^4$]", True),
-    ("fall_rate", "fall rate", False),
+    ("mean_state_cost_m", "state cost [m]", True, None),
+    ("mean_snap_cost_m_s4", "snap cost [m/s$^4$]", True, None),
+    ("fall_rate", "fall rate", False, 1.0),
+    ("mean_reward", "mean return", False, None),
 )
 
 
@@ -50,32 +54,48 @@ def mean_and_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return mean, mean - half, mean + half
 
 
-def plot_learning_curves(runs: dict[str, list[str | Path]], path: str | Path, *, title: str = "") -> Path:
+def plot_learning_curves(
+    runs: dict[str, list[str | Path]],
+    path: str | Path,
+    *,
+    title: str = "",
+    reference: dict[str, float] | None = None,
+    reference_label: str = "base controller alone",
+) -> Path:
     """One figure: a column per quantity, a line (mean over seeds) and band (95 %) per algorithm.
 
     Args:
         runs: algorithm label -> its run directories (one per training seed).
         path: the PNG to write.
         title: figure title.
+        reference: eval.jsonl key -> a value drawn as a dashed line (keys of ``PANELS``).
+        reference_label: the legend entry of the reference.
     """
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.4))
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.0 * len(PANELS), 3.4))
     for label, dirs in runs.items():
         logs = [read_eval_log(d) for d in dirs]
         steps = min(len(log) for log in logs)  # seeds evaluated at the same step counts
         x = np.array([row["timesteps"] for row in logs[0][:steps]], dtype=float)
-        for ax, (key, ylabel, log_scale) in zip(axes, PANELS, strict=True):
+        for ax, (key, ylabel, log_scale, upper) in zip(axes, PANELS, strict=True):
             values = np.array([[np.nan if row[key] is None else row[key] for row in log[:steps]] for log in logs])
             mean, low, high = mean_and_interval(values.astype(float))
             ax.plot(x, mean, label=f"{label} ({len(dirs)} seed{'s' if len(dirs) > 1 else ''})")
             if len(dirs) > 1:  # the interval clipped to the quantity's range (costs > 0, rates in [0, 1])
-                low = np.maximum(low, 0.5 * np.nanmin(values) if log_scale else 0.0)
-                high = high if log_scale else np.minimum(high, 1.0)
+                if log_scale:
+                    low = np.maximum(low, 0.5 * np.nanmin(values))
+                if upper is not None:
+                    low, high = np.maximum(low, 0.0), np.minimum(high, upper)
                 ax.fill_between(x, low, high, alpha=0.25)
             ax.set_xlabel("timesteps")
             ax.set_ylabel(ylabel)
             if log_scale:
                 ax.set_yscale("log")
+    for ax, (key, *_) in zip(axes, PANELS, strict=True):
+        if reference is not None and reference.get(key) is not None:
+            ax.axhline(reference[key], color="black", linestyle="--", linewidth=1.0, label=reference_label)
     axes[0].legend(fontsize=8)
+    if reference is not None:
+        axes[-1].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -90,8 +110,8 @@ def plot_learning_curves(runs: dict[str, list[str | Path]], path: str | Path, *,
 ALGORITHM_TITLES = {
     "ppo": "PPO from scratch",
     "sac": "SAC from scratch",
-    "residual-ppo": "residual PPO on TSID-Adm (step 0: the base controller)",
-    "residual-ppo-gated": "gated residual PPO on TSID-Adm, on its hard conditions (step 0: the base)",
+    "residual-ppo": "residual PPO on TSID-Adm (step 0: the untrained residual)",
+    "residual-ppo-gated": "gated residual PPO on TSID-Adm, on its hard conditions (step 0: the untrained residual)",
 }
 
 

@@ -24,12 +24,16 @@ def test_a_figure_is_drawn_from_eval_logs(tmp_path):
         run.mkdir()
         rows = [
             {"timesteps": t, "mean_state_cost_m": 0.01 / (1 + t) + seed * 1e-3, "mean_snap_cost_m_s4": 100.0 + t,
-             "fall_rate": 1.0 / (1 + t)} for t in range(4)
+             "fall_rate": 1.0 / (1 + t), "mean_reward": 10.0 * t} for t in range(4)
         ]  # fmt: skip
         (run / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         dirs.append(run)
     out = plot_learning_curves({"ppo": dirs}, tmp_path / "curves.png", title="t")
     assert out.stat().st_size > 10_000
+    base = {"fall_rate": 0.5, "mean_reward": 12.0, "mean_state_cost_m": None}
+    without = plot_learning_curves({"ppo": dirs}, tmp_path / "without_base.png").read_bytes()
+    with_base = plot_learning_curves({"ppo": dirs}, tmp_path / "with_base.png", reference=base).read_bytes()
+    assert with_base != without
 
 
 def test_one_figure_per_shipped_algorithm_with_every_seed(tmp_path):
@@ -38,8 +42,8 @@ def test_one_figure_per_shipped_algorithm_with_every_seed(tmp_path):
         for seed in range(3):
             run = tmp_path / algorithm / f"seed-{seed}"
             run.mkdir(parents=True)
-            rows = [{"timesteps": t, "mean_state_cost_m": 0.01, "mean_snap_cost_m_s4": 100.0, "fall_rate": 0.5}
-                    for t in (0, 10)]  # fmt: skip
+            rows = [{"timesteps": t, "mean_state_cost_m": 0.01, "mean_snap_cost_m_s4": 100.0, "fall_rate": 0.5,
+                     "mean_reward": 1.0} for t in (0, 10)]  # fmt: skip
             (run / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
             agents.append((algorithm, seed, run))
     paths = plot_shipped_learning_curves(tmp_path / "figures", agents)

@@ -78,8 +78,8 @@ def test_the_shipped_residual_breaks_its_base_on_stiff_ground(run):
     assert episode.outcome == "fell" and episode.duration < 0.7  # 0.38-0.58 s
 
 
-def test_residual_vs_base_compares_on_the_same_episodes():
-    from train.residual_vs_base import compare
+def test_residual_vs_base_compares_on_the_same_episodes(tmp_path):
+    from train.residual_vs_base import compare, plot_curves
 
     out = compare(RESIDUAL_RUNS[:1], 2)
     assert out["episodes"] == 2 and set(out["base"]) == {"falls", "mean_return", "mean_state_cost_m",
@@ -96,6 +96,9 @@ def test_residual_vs_base_compares_on_the_same_episodes():
     curve = mine["learning_curve"]
     rows = (RESIDUAL_RUNS[0] / "eval.jsonl").read_text().splitlines()
     assert [c["timesteps"] for c in curve["evaluations"]] == [json.loads(r)["timesteps"] for r in rows]
+    assert curve["base_evaluation"]["fall_rate"] == curve["base_fall_rate"]
+    assert curve["base_evaluation"]["mean_reward"] == curve["base_mean_return"]
+    assert plot_curves(RESIDUAL_RUNS[:1], out, tmp_path / "curves.png").stat().st_size > 10_000
     assert curve["curve_never_below_base"] is all(
         c["fall_rate"] <= curve["base_fall_rate"] and c["mean_return"] >= curve["base_mean_return"]
         for c in curve["evaluations"]

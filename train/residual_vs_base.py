@@ -2,6 +2,7 @@
 
     python -m train.residual_vs_base 30 agents/trained/residual-ppo/seed-0 agents/trained/residual-ppo/seed-1
     python -m train.residual_vs_base 30 RUN_DIR --env-kwargs '{"residual_scale": 0.2, ...}'
+    python -m train.residual_vs_base 100 RUN_DIR ... --figure curves.png
 
 runs the residual env of the first agent's card (its training distribution; ``--env-kwargs``
 another) for ``n`` fresh episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a
@@ -29,7 +30,9 @@ above 1).
 those episodes (recomputed here, with the card's env settings): the fall rates, the mean
 returns, and the evaluation episodes with a lower return or a fall where the base stood.
 ``curve_never_below_base`` holds if no evaluation has a higher fall rate or a lower mean return
-than the base's.
+than the base's. ``--figure PNG`` draws the runs' learning curves (``eval.learning_curves``),
+one line per parent directory (an algorithm's seeds), with the base alone on the first run's
+evaluation episodes as the dashed reference.
 """
 
 from __future__ import annotations
@@ -131,7 +134,7 @@ def curve_against_base(run_dir: str | Path, agent) -> dict:
     """The run's evaluations along training against the base alone on the same episodes (module docstring)."""
     import gymnasium as gym
 
-    from train.callbacks import run_episodes
+    from train.callbacks import run_episodes, summarize
 
     rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines()]
     env = gym.make(agent.env_id, **agent.env_kwargs)
@@ -154,6 +157,7 @@ def curve_against_base(run_dir: str | Path, agent) -> dict:
     return {
         "base_fall_rate": base_falls,
         "base_mean_return": base_return,
+        "base_evaluation": summarize(base),  # the base as an eval.jsonl row (without timesteps)
         "evaluations": curve,
         "curve_never_below_base": all(c["fall_rate"] <= base_falls and c["mean_return"] >= base_return for c in curve),
     }
@@ -210,23 +214,47 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
     return out
 
 
+def plot_curves(run_dirs: list[str | Path], out: dict, path: str | Path) -> Path:
+    """The learning curves of ``run_dirs`` by parent directory, the base of ``out`` (``compare``) as reference."""
+    from eval.learning_curves import plot_learning_curves
+
+    groups: dict[str, list[Path]] = {}
+    for run_dir in run_dirs:
+        groups.setdefault(str(Path(run_dir).parent), []).append(Path(run_dir))
+    first = out[str(run_dirs[0])]["learning_curve"]["base_evaluation"]
+    return plot_learning_curves(
+        groups, path, title="residual agents against their base on the evaluation episodes", reference=first
+    )
+
+
+def _option(argv: list[str], name: str, what: str) -> tuple[str | None, list[str]]:
+    if name not in argv:
+        return None, argv
+    at = argv.index(name)
+    if at + 1 >= len(argv):
+        raise ValueError(f"{name} needs {what}")
+    return argv[at + 1], argv[:at] + argv[at + 2 :]
+
+
 def main(argv: list[str]) -> int:
-    """``python -m train.residual_vs_base N RUN_DIR ... [--env-kwargs JSON]``: the comparison as JSON."""
-    env_kwargs = None
-    if "--env-kwargs" in argv:
-        at = argv.index("--env-kwargs")
-        if at + 1 >= len(argv):
-            print("--env-kwargs needs a JSON object", file=sys.stderr)
-            return 2
-        env_kwargs = json.loads(argv[at + 1])
-        argv = argv[:at] + argv[at + 2 :]
+    """``python -m train.residual_vs_base N RUN_DIR ... [--env-kwargs JSON] [--figure PNG]``: JSON on stdout."""
+    try:
+        env_kwargs, argv = _option(argv, "--env-kwargs", "a JSON object")
+        figure, argv = _option(argv, "--figure", "a PNG path")
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
+        return 2
     if len(argv) < 2 or not argv[0].isdigit() or int(argv[0]) < 1:
         print(
-            "usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ... [--env-kwargs JSON]",
+            "usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ... [--env-kwargs JSON] "
+            "[--figure PNG]",
             file=sys.stderr,
         )
         return 2
-    print(json.dumps(compare(argv[1:], int(argv[0]), env_kwargs), indent=1))
+    out = compare(argv[1:], int(argv[0]), None if env_kwargs is None else json.loads(env_kwargs))
+    if figure is not None:
+        plot_curves(argv[1:], out, figure)
+    print(json.dumps(out, indent=1))
     return 0
 
 
