@@ -126,7 +126,12 @@ VisoElasticBalanceResidual-v0: &residual
   # GAE window ~ 17 steps = 0.17 s
   gae_lambda: 0.95
   # Small steps, so that the early updates of an untrained critic do not drag the residual far
-  # from 0 (SB3's PPO has no actor-freezing critic warm-up). Measured over 32k steps (16
+  # from 0. (train.callbacks.ResidualWarmStart adds the residual-RL start SB3's PPO lacks: the
+  # action head zeroed and critic-only updates first; named under this entry's `callback` key,
+  # or with --params, it is not part of the shipped settings: on the gated residual's hard
+  # conditions, 3 seeds x 1.5M, the first actor update after 100k critic-only steps lowered the
+  # evaluation return already, and the runs ended no better; agents/trials/README.md,
+  # gated-residual-warm-start.) Measured over 32k steps (16
   # updates, same evaluation episodes): at lin_1e-4 the evaluation state cost went from the
   # base's 1.5 mm to 7-9 mm (reward 5820 -> 4290); at lin_1e-5 it went to 1.2 mm (reward 5840).
   # On the first training distribution (the env's defaults: noiseless, no pushes, where the
