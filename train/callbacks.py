@@ -208,9 +208,11 @@ class ResidualWarmStart(BaseCallback):
     """Start a residual policy at exactly zero and train its critic alone for a while.
 
     Without it, the first PPO updates use the advantages of a critic that knows nothing yet and
-    move the mean residual away from zero: the shipped gated residual's evaluation return fell
-    below its base's in 5 of the 10 fixed episodes after 100k steps, in every seed
-    (``agents/trained/residual-ppo-gated/*/eval.jsonl``).
+    move the mean residual away from zero: after 100k steps the shipped gated residual's
+    evaluation return was below its base's in 6 of the 10 fixed episodes, in every seed
+    (``python -m train.residual_vs_base``'s learning curve). With it (100k critic-only steps) no
+    evaluation fell below the base beyond noise, but the mean return still dipped after the
+    first actor update (``agents/trials/README.md``, gated-residual-warm-start).
 
     Args:
         critic_only_steps: total environment steps from the start of training during which the
