@@ -68,19 +68,28 @@ def _outcome(episode: dict) -> dict:
     return {key: episode[key] for key in keys}
 
 
+#: The ways one episode can be worse than the base's (``_worse``).
+FELL, LOWER_RETURN = "fell where the base stood", "lower return"
+HIGHER_STATE, HIGHER_SNAP = "higher state cost", "higher snap cost"
+
+
 def _worse(base: dict, mine: dict) -> list[str]:
-    """How ``mine`` is worse than ``base`` on one episode (empty: not worse)."""
+    """How ``mine`` is worse than ``base`` on one episode (empty: not worse); the one rule of ``never_worse``."""
     why = []
     if mine["terminated"] and not base["terminated"]:
-        why.append("fell where the base stood")
+        why.append(FELL)
     if mine["return"] < base["return"]:
-        why.append("lower return")
+        why.append(LOWER_RETURN)
     if not (base["terminated"] or mine["terminated"]):
         if mine["state_cost_m"] > base["state_cost_m"]:
-            why.append("higher state cost")
+            why.append(HIGHER_STATE)
         if mine["snap_cost_m_s4"] > base["snap_cost_m_s4"]:
-            why.append("higher snap cost")
+            why.append(HIGHER_SNAP)
     return why
+
+
+def _count(whys: list[list[str]], reason: str) -> int:
+    return sum(reason in why for why in whys)
 
 
 #: Resamples and seed of the paired bootstrap (module docstring).
@@ -130,36 +139,45 @@ def paired(pairs: list[tuple[dict, dict]]) -> dict:
     return out
 
 
-def curve_against_base(run_dir: str | Path, agent) -> dict:
-    """The run's evaluations along training against the base alone on the same episodes (module docstring)."""
+def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None) -> dict:
+    """The run's evaluations along training against the base alone on the same episodes (module docstring).
+
+    ``base_runs`` caches the base's episodes across runs with the same env settings and
+    evaluation seeds (``compare`` passes one dict for all its runs).
+    """
     import gymnasium as gym
 
     from train.callbacks import run_episodes, summarize
 
     rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines()]
-    env = gym.make(agent.env_id, **agent.env_kwargs)
-    base = run_episodes(ZeroResidual(), env, [e["seed"] for e in rows[0]["episodes"]])
-    base_falls = float(np.mean([e["terminated"] for e in base]))
-    base_return = float(np.mean([e["return"] for e in base]))
+    seeds = tuple(e["seed"] for e in rows[0]["episodes"])
+    key = (agent.env_id, json.dumps(agent.env_kwargs, sort_keys=True), seeds)
+    base_runs = {} if base_runs is None else base_runs
+    if key not in base_runs:
+        base_runs[key] = run_episodes(ZeroResidual(), gym.make(agent.env_id, **agent.env_kwargs), seeds)
+    base = base_runs[key]
+    base_row = summarize(base)  # the base as an eval.jsonl row (without timesteps)
     curve = []
     for row in rows:
         pairs = list(zip(base, row["episodes"], strict=True))
+        whys = [_worse(b, m) for b, m in pairs]
         curve.append(
             {
                 "timesteps": row["timesteps"],
                 "fall_rate": row["fall_rate"],
                 "mean_return": row["mean_reward"],
-                "episodes_with_lower_return": sum(m["return"] < b["return"] for b, m in pairs),
-                "falls_where_base_stood": sum(m["terminated"] and not b["terminated"] for b, m in pairs),
+                "episodes_with_lower_return": _count(whys, LOWER_RETURN),
+                "falls_where_base_stood": _count(whys, FELL),
                 "return_difference": paired_interval([m["return"] - b["return"] for b, m in pairs]),
             }
         )
+    falls, mean_return = base_row["fall_rate"], base_row["mean_reward"]
     return {
-        "base_fall_rate": base_falls,
-        "base_mean_return": base_return,
-        "base_evaluation": summarize(base),  # the base as an eval.jsonl row (without timesteps)
+        "base_fall_rate": falls,
+        "base_mean_return": mean_return,
+        "base_evaluation": base_row,
         "evaluations": curve,
-        "curve_never_below_base": all(c["fall_rate"] <= base_falls and c["mean_return"] >= base_return for c in curve),
+        "curve_never_below_base": all(c["fall_rate"] <= falls and c["mean_return"] >= mean_return for c in curve),
     }
 
 
@@ -182,19 +200,21 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
     seeds = [EVAL_SEED_BASE + 10_000 + k for k in range(n_episodes)]
     base = run_episodes(ZeroResidual(), env, seeds)
     out = {"episodes": n_episodes, "env_kwargs": env_kwargs or agents[0].env_kwargs, "base": summary(base)}
+    base_runs: dict = {}  # the base on each set of evaluation episodes, shared by the runs' curves
     for run_dir, agent in zip(run_dirs, agents, strict=True):
         mine = run_episodes(agent, env, seeds)
         pairs = list(zip(base, mine, strict=True))
+        whys = [_worse(b, m) for b, m in pairs]
         both = [(b, m) for b, m in pairs if not (b["terminated"] or m["terminated"])]
         out[str(run_dir)] = row = {
             **summary(mine),
-            "falls_where_base_stood": sum(m["terminated"] and not b["terminated"] for b, m in pairs),
+            "falls_where_base_stood": _count(whys, FELL),
             "stands_where_base_fell": sum(b["terminated"] and not m["terminated"] for b, m in pairs),
-            "episodes_with_lower_return": sum(m["return"] < b["return"] for b, m in pairs),
+            "episodes_with_lower_return": _count(whys, LOWER_RETURN),
             "episodes_the_gate_opened": sum((m["residual_gate_max"] or 0.0) > 0.0 for m in mine),
             "both_stood": len(both),
-            "higher_state_cost_where_both_stood": sum(m["state_cost_m"] > b["state_cost_m"] for b, m in both),
-            "higher_snap_cost_where_both_stood": sum(m["snap_cost_m_s4"] > b["snap_cost_m_s4"] for b, m in both),
+            "higher_state_cost_where_both_stood": _count(whys, HIGHER_STATE),
+            "higher_snap_cost_where_both_stood": _count(whys, HIGHER_SNAP),
             "largest_state_cost_ratio_where_both_stood": max(
                 (m["state_cost_m"] / b["state_cost_m"] for b, m in both), default=float("nan")
             ),
@@ -204,13 +224,13 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
         }
         row["worse_episodes"] = [
             {"seed": b["seed"], "why": why, "base": _outcome(b), "agent": _outcome(m)}
-            for b, m in pairs
-            if (why := _worse(b, m))
+            for (b, m), why in zip(pairs, whys, strict=True)
+            if why
         ]
         row["never_worse"] = not row["worse_episodes"]
         row["paired"] = paired(pairs)
         if (Path(run_dir) / "eval.jsonl").is_file():
-            row["learning_curve"] = curve_against_base(run_dir, agent)
+            row["learning_curve"] = curve_against_base(run_dir, agent, base_runs)
     return out
 
 
