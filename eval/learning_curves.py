@@ -54,23 +54,14 @@ def mean_and_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return mean, mean - half, mean + half
 
 
-def plot_learning_curves(
+def learning_curve_figure(
     runs: dict[str, list[str | Path]],
-    path: str | Path,
     *,
     title: str = "",
     reference: dict[str, float] | None = None,
     reference_label: str = "base controller alone",
-) -> Path:
-    """One figure: a column per quantity, a line (mean over seeds) and band (95 %) per algorithm.
-
-    Args:
-        runs: algorithm label -> its run directories (one per training seed).
-        path: the PNG to write.
-        title: figure title.
-        reference: eval.jsonl key -> a value drawn as a dashed line (keys of ``PANELS``).
-        reference_label: the legend entry of the reference.
-    """
+):
+    """The figure of ``plot_learning_curves`` (its arguments but the path), not yet saved."""
     fig, axes = plt.subplots(1, len(PANELS), figsize=(4.0 * len(PANELS), 3.4))
     for label, dirs in runs.items():
         logs = [read_eval_log(d) for d in dirs]
@@ -90,15 +81,38 @@ def plot_learning_curves(
             ax.set_ylabel(ylabel)
             if log_scale:
                 ax.set_yscale("log")
+    reference_line = None
     for ax, (key, *_) in zip(axes, PANELS, strict=True):
         if reference is not None and reference.get(key) is not None:
-            ax.axhline(reference[key], color="black", linestyle="--", linewidth=1.0, label=reference_label)
-    axes[0].legend(fontsize=8)
-    if reference is not None:
-        axes[-1].legend(fontsize=8)
+            reference_line = ax.axhline(reference[key], color="black", linestyle="--", linewidth=1.0)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if reference_line is not None:  # one legend, on the first panel, with the reference's entry
+        handles, labels = [*handles, reference_line], [*labels, reference_label]
+    axes[0].legend(handles, labels, fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
+    return fig
+
+
+def plot_learning_curves(
+    runs: dict[str, list[str | Path]],
+    path: str | Path,
+    *,
+    title: str = "",
+    reference: dict[str, float] | None = None,
+    reference_label: str = "base controller alone",
+) -> Path:
+    """One figure: a column per quantity, a line (mean over seeds) and band (95 %) per algorithm.
+
+    Args:
+        runs: algorithm label -> its run directories (one per training seed).
+        path: the PNG to write.
+        title: figure title.
+        reference: eval.jsonl key -> a value drawn as a dashed line (keys of ``PANELS``).
+        reference_label: the legend entry of the reference.
+    """
+    fig = learning_curve_figure(runs, title=title, reference=reference, reference_label=reference_label)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

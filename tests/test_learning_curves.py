@@ -5,7 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from eval.learning_curves import mean_and_interval, plot_learning_curves, plot_shipped_learning_curves
+from eval.learning_curves import (
+    PANELS,
+    learning_curve_figure,
+    mean_and_interval,
+    plot_learning_curves,
+    plot_shipped_learning_curves,
+)
 
 
 def test_the_interval_is_the_t_interval_of_the_mean():
@@ -17,7 +23,7 @@ def test_the_interval_is_the_t_interval_of_the_mean():
     assert high[1] - low[1] == pytest.approx(2 * 12.706204736174707 * np.sqrt(2.0) / np.sqrt(2))
 
 
-def test_a_figure_is_drawn_from_eval_logs(tmp_path):
+def _two_seed_logs(tmp_path):
     dirs = []
     for seed in range(2):
         run = tmp_path / f"seed-{seed}"
@@ -28,12 +34,28 @@ def test_a_figure_is_drawn_from_eval_logs(tmp_path):
         ]  # fmt: skip
         (run / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         dirs.append(run)
+    return dirs
+
+
+def test_a_figure_is_drawn_from_eval_logs(tmp_path):
+    dirs = _two_seed_logs(tmp_path)
     out = plot_learning_curves({"ppo": dirs}, tmp_path / "curves.png", title="t")
     assert out.stat().st_size > 10_000
     base = {"fall_rate": 0.5, "mean_reward": 12.0, "mean_state_cost_m": None}
     without = plot_learning_curves({"ppo": dirs}, tmp_path / "without_base.png").read_bytes()
     with_base = plot_learning_curves({"ppo": dirs}, tmp_path / "with_base.png", reference=base).read_bytes()
     assert with_base != without
+
+
+def test_one_legend_names_every_run_and_the_reference(tmp_path):
+    dirs = _two_seed_logs(tmp_path)
+    base = {"fall_rate": 0.5, "mean_reward": 12.0, "mean_state_cost_m": None}
+    fig = learning_curve_figure({"ppo": dirs, "sac": dirs[:1]}, reference=base, reference_label="TSID-Adm")
+    legends = [ax.get_legend() for ax in fig.axes]
+    assert len(fig.axes) == len(PANELS) and legends[0] is not None and legends[1:] == [None] * (len(PANELS) - 1)
+    assert [t.get_text() for t in legends[0].get_texts()] == ["ppo (2 seeds)", "sac (1 seed)", "TSID-Adm"]
+    dashed = [line for ax in fig.axes for line in ax.get_lines() if line.get_linestyle() == "--"]
+    assert sorted(line.get_ydata()[0] for line in dashed) == [0.5, 12.0]  # the state cost has no reference
 
 
 def test_one_figure_per_shipped_algorithm_with_every_seed(tmp_path):
