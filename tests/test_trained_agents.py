@@ -103,6 +103,14 @@ def test_residual_vs_base_compares_on_the_same_episodes(tmp_path):
         c["fall_rate"] <= curve["base_fall_rate"] and c["mean_return"] >= curve["base_mean_return"]
         for c in curve["evaluations"]
     )
+    spread = out["base_rounding_spread"]
+    assert spread["twin_residuals"] == [1e-9, -1e-9] and 0 <= spread["outcome_differs"] <= 2
+    # the rounding envelope only widens the base: every episode worse beyond it is worse than the base alone
+    strict = {e["seed"]: set(e["why"]) for e in mine["worse_episodes"]}
+    beyond = mine["beyond_rounding"]
+    assert all(set(e["why"]) <= strict.get(e["seed"], set()) for e in beyond["worse_episodes"])
+    assert beyond["never_worse"] is (beyond["worse_episodes"] == [])
+    assert all(beyond[key] <= mine[key] for key in counts)
 
 
 TRIALS = Path(__file__).parents[1] / "agents" / "trials"
@@ -145,6 +153,23 @@ def test_every_shipped_agent_file_is_package_data():
     packaged = {path for pattern in globs for path in (root / "agents").glob(pattern)}
     shipped = {path for path in TRAINED.rglob("*") if path.is_file()}
     assert shipped and shipped == packaged
+
+
+def test_the_rounding_envelope_forgives_what_a_twin_of_the_base_also_does():
+    from train.residual_vs_base import FELL, HIGHER_SNAP, HIGHER_STATE, LOWER_RETURN, _worse, envelope
+
+    def episode(ret, fell=False, state=0.010, snap=100.0):
+        return {"return": ret, "terminated": fell, "state_cost_m": state, "snap_cost_m_s4": snap}
+
+    base, twin_up, twin_down = episode(500.0), episode(500.4, snap=102.0), episode(499.5, state=0.011)
+    alone, envelope_ = envelope([base]), envelope([base, twin_up, twin_down])
+    assert envelope_ == {"return_low": 499.5, "all_stood": True, "state_cost_high": 0.011, "snap_cost_high": 102.0}
+    agent = episode(499.8, state=0.0105, snap=101.0)  # below the base, within what its twins do
+    assert _worse(alone, agent) == [LOWER_RETURN, HIGHER_STATE, HIGHER_SNAP] and _worse(envelope_, agent) == []
+    assert _worse(envelope_, episode(499.0, snap=103.0)) == [LOWER_RETURN, HIGHER_SNAP]
+    assert _worse(envelope_, episode(200.0, fell=True)) == [FELL, LOWER_RETURN]
+    twin_falls = envelope([base, episode(300.0, fell=True)])  # a fall a rounding twin also has is not counted
+    assert twin_falls["all_stood"] is False and _worse(twin_falls, episode(400.0, fell=True)) == []
 
 
 def test_paired_interval_brackets_the_mean_and_flags_only_a_consistent_difference():

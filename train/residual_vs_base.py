@@ -25,6 +25,19 @@ cost (reported as the geometric-mean ratio and its interval). ``worse_beyond_noi
 measures whose whole interval lies on the worse side (lower return; more falls; a cost ratio
 above 1).
 
+``beyond_rounding`` repeats the episode-by-episode check against the base's **rounding
+envelope**: besides the base alone, its two "rounding twins" run every episode, the base with a
+constant residual of +1e-9 and -1e-9 of the residual's range on every joint (2e-10 of the
+torque limits at ``residual_scale`` 0.2, acting where a gate opens), a change far below floating
+point's reach on any other machine's libraries. These episodes are chaotic: on 30 episodes of
+the gated residual's training distribution such a twin moves the return by more than 0.1 % in
+4-5, lowers it in 5-7 and moves the snap cost of a standing episode by up to 3 %, so an
+episode-by-episode verdict against the one base realisation hinges on rounding.
+``base_rounding_spread`` reports that spread; ``beyond_rounding`` counts an episode as worse only
+where the agent is worse than every realisation (a fall where all three stood, a return below
+all three, a cost above all three where all stood), with its ``worse_episodes`` and
+``never_worse``.
+
 ``learning_curve`` reads the same question along training: each evaluation of the run's
 ``eval.jsonl`` (its fixed evaluation episodes, ``train.callbacks``) against the base alone on
 those episodes (recomputed here, with the card's env settings): the fall rates, the mean
@@ -52,6 +65,21 @@ class ZeroResidual:
         return np.zeros(4, dtype=np.float32), None
 
 
+class ConstantResidual:
+    """The same residual on every joint at every step (of the residual's range, in [-1, 1])."""
+
+    def __init__(self, value: float) -> None:
+        self.action = np.full(4, value, dtype=np.float32)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """The constant residual torques."""
+        return self.action.copy(), None
+
+
+#: The base's rounding twins (module docstring): constant residuals of the residual's range.
+ROUNDING_RESIDUALS = (1e-9, -1e-9)
+
+
 def summary(episodes: list[dict]) -> dict:
     """Fall rate, mean return, mean state cost [m] and median snap cost [m/s^4] of the episodes that stood."""
     stood = [e for e in episodes if not e["terminated"]]
@@ -71,21 +99,73 @@ def _outcome(episode: dict) -> dict:
 #: The ways one episode can be worse than the base's (``_worse``).
 FELL, LOWER_RETURN = "fell where the base stood", "lower return"
 HIGHER_STATE, HIGHER_SNAP = "higher state cost", "higher snap cost"
+#: The count of each reason in a verdict (the same keys in the strict row and ``beyond_rounding``).
+COUNT_KEYS = {
+    FELL: "falls_where_base_stood",
+    LOWER_RETURN: "episodes_with_lower_return",
+    HIGHER_STATE: "higher_state_cost_where_both_stood",
+    HIGHER_SNAP: "higher_snap_cost_where_both_stood",
+}
+
+
+def envelope(realisations: list[dict]) -> dict:
+    """The base's outcomes of one episode over its realisations: the base alone, or with its twins.
+
+    Returns the lowest return, whether every realisation stood and, if so, the highest state
+    [m] and snap [m/s^4] cost; with one realisation, that episode's own outcome.
+    """
+    stood = not any(r["terminated"] for r in realisations)
+    return {
+        "return_low": min(r["return"] for r in realisations),
+        "all_stood": stood,
+        "state_cost_high": max(r["state_cost_m"] for r in realisations) if stood else None,
+        "snap_cost_high": max(r["snap_cost_m_s4"] for r in realisations) if stood else None,
+    }
 
 
 def _worse(base: dict, mine: dict) -> list[str]:
-    """How ``mine`` is worse than ``base`` on one episode (empty: not worse); the one rule of ``never_worse``."""
+    """How ``mine`` is worse than the base's ``envelope`` on one episode (empty: not worse); the one rule."""
     why = []
-    if mine["terminated"] and not base["terminated"]:
+    if mine["terminated"] and base["all_stood"]:
         why.append(FELL)
-    if mine["return"] < base["return"]:
+    if mine["return"] < base["return_low"]:
         why.append(LOWER_RETURN)
-    if not (base["terminated"] or mine["terminated"]):
-        if mine["state_cost_m"] > base["state_cost_m"]:
+    if base["all_stood"] and not mine["terminated"]:
+        if mine["state_cost_m"] > base["state_cost_high"]:
             why.append(HIGHER_STATE)
-        if mine["snap_cost_m_s4"] > base["snap_cost_m_s4"]:
+        if mine["snap_cost_m_s4"] > base["snap_cost_high"]:
             why.append(HIGHER_SNAP)
     return why
+
+
+def rounding_spread(base: list[dict], twins: list[list[dict]]) -> dict:
+    """How far the base's rounding twins move its episodes (``base_rounding_spread``)."""
+    rows = list(zip(base, *twins, strict=True))
+    stood = [r for r in rows if not any(e["terminated"] for e in r)]
+
+    def ratio_range(key: str) -> list[float] | None:
+        ratios = [e[key] / r[0][key] for r in stood for e in r[1:]]
+        return [min(ratios), max(ratios)] if ratios else None
+
+    return {
+        "twin_residuals": list(ROUNDING_RESIDUALS),
+        "outcome_differs": sum(len({e["terminated"] for e in r}) > 1 for r in rows),
+        "return_differs_over_0_1_percent": sum(
+            any(abs(e["return"] - r[0]["return"]) > 1e-3 * abs(r[0]["return"]) for e in r[1:]) for r in rows
+        ),
+        "a_twin_returns_less": sum(any(e["return"] < r[0]["return"] for e in r[1:]) for r in rows),
+        "all_stood": len(stood),
+        "state_cost_ratio_range": ratio_range("state_cost_m"),
+        "snap_cost_ratio_range": ratio_range("snap_cost_m_s4"),
+    }
+
+
+def _verdict(pairs: list[tuple[dict, dict]]) -> dict:
+    """``worse_episodes`` and ``never_worse`` over (base envelope, agent episode) pairs."""
+    worse = [
+        {"seed": m["seed"], "why": why, "base": b, "agent": _outcome(m)} for b, m in pairs if (why := _worse(b, m))
+    ]
+    return {"worse_episodes": worse, "never_worse": not worse}
 
 
 def _count(whys: list[list[str]], reason: str) -> int:
@@ -160,7 +240,7 @@ def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None
     curve = []
     for row in rows:
         pairs = list(zip(base, row["episodes"], strict=True))
-        whys = [_worse(b, m) for b, m in pairs]
+        whys = [_worse(envelope([b]), m) for b, m in pairs]
         curve.append(
             {
                 "timesteps": row["timesteps"],
@@ -199,12 +279,19 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
     env = gym.make(agents[0].env_id, **(agents[0].env_kwargs if env_kwargs is None else env_kwargs))
     seeds = [EVAL_SEED_BASE + 10_000 + k for k in range(n_episodes)]
     base = run_episodes(ZeroResidual(), env, seeds)
-    out = {"episodes": n_episodes, "env_kwargs": env_kwargs or agents[0].env_kwargs, "base": summary(base)}
+    twins = [run_episodes(ConstantResidual(value), env, seeds) for value in ROUNDING_RESIDUALS]
+    rounding = [envelope(list(r)) for r in zip(base, *twins, strict=True)]
+    out = {
+        "episodes": n_episodes,
+        "env_kwargs": env_kwargs or agents[0].env_kwargs,
+        "base": summary(base),
+        "base_rounding_spread": rounding_spread(base, twins),
+    }
     base_runs: dict = {}  # the base on each set of evaluation episodes, shared by the runs' curves
     for run_dir, agent in zip(run_dirs, agents, strict=True):
         mine = run_episodes(agent, env, seeds)
         pairs = list(zip(base, mine, strict=True))
-        whys = [_worse(b, m) for b, m in pairs]
+        whys = [_worse(envelope([b]), m) for b, m in pairs]
         both = [(b, m) for b, m in pairs if not (b["terminated"] or m["terminated"])]
         out[str(run_dir)] = row = {
             **summary(mine),
@@ -228,6 +315,11 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
             if why
         ]
         row["never_worse"] = not row["worse_episodes"]
+        beyond = _verdict(list(zip(rounding, mine, strict=True)))
+        row["beyond_rounding"] = {
+            **{key: _count([e["why"] for e in beyond["worse_episodes"]], why) for why, key in COUNT_KEYS.items()},
+            **beyond,
+        }
         row["paired"] = paired(pairs)
         if (Path(run_dir) / "eval.jsonl").is_file():
             row["learning_curve"] = curve_against_base(run_dir, agent, base_runs)
