@@ -103,6 +103,12 @@ def test_residual_vs_base_compares_on_the_same_episodes(tmp_path):
         c["fall_rate"] <= curve["base_fall_rate"] and c["mean_return"] >= curve["base_mean_return"]
         for c in curve["evaluations"]
     )
+    low, high = curve["base_rounding_range"]["mean_return"]
+    assert low <= curve["base_mean_return"] <= high
+    assert curve["curve_never_below_base_beyond_rounding"] >= curve["curve_never_below_base"]
+    assert all(
+        c["episodes_with_lower_return_beyond_rounding"] <= c["episodes_with_lower_return"] for c in curve["evaluations"]
+    )
     spread = out["base_rounding_spread"]
     assert spread["twin_residuals"] == [1e-9, -1e-9] and 0 <= spread["outcome_differs"] <= 2
     # the rounding envelope only widens the base: every episode worse beyond it is worse than the base alone

@@ -43,7 +43,9 @@ all three, a cost above all three where all stood), with its ``worse_episodes`` 
 those episodes (recomputed here, with the card's env settings): the fall rates, the mean
 returns, and the evaluation episodes with a lower return or a fall where the base stood.
 ``curve_never_below_base`` holds if no evaluation has a higher fall rate or a lower mean return
-than the base's. ``--figure PNG`` draws the runs' learning curves (``eval.learning_curves``),
+than the base's; ``curve_never_below_base_beyond_rounding`` if none has a higher fall rate
+than every realisation of the base (itself and its two rounding twins) or a lower mean return
+than every one (``base_rounding_range``). ``--figure PNG`` draws the runs' learning curves (``eval.learning_curves``),
 one line per parent directory (an algorithm's seeds), with the base alone on the first run's
 evaluation episodes as the dashed reference.
 """
@@ -222,8 +224,8 @@ def paired(pairs: list[tuple[dict, dict]]) -> dict:
 def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None) -> dict:
     """The run's evaluations along training against the base alone on the same episodes (module docstring).
 
-    ``base_runs`` caches the base's episodes across runs with the same env settings and
-    evaluation seeds (``compare`` passes one dict for all its runs).
+    ``base_runs`` caches the base's episodes and its rounding twins' across runs with the same
+    env settings and evaluation seeds (``compare`` passes one dict for all its runs).
     """
     import gymnasium as gym
 
@@ -234,13 +236,19 @@ def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None
     key = (agent.env_id, json.dumps(agent.env_kwargs, sort_keys=True), seeds)
     base_runs = {} if base_runs is None else base_runs
     if key not in base_runs:
-        base_runs[key] = run_episodes(ZeroResidual(), gym.make(agent.env_id, **agent.env_kwargs), seeds)
-    base = base_runs[key]
+        env = gym.make(agent.env_id, **agent.env_kwargs)
+        base_runs[key] = [
+            run_episodes(p, env, seeds) for p in (ZeroResidual(), *map(ConstantResidual, ROUNDING_RESIDUALS))
+        ]
+    base, *twins = base_runs[key]
     base_row = summarize(base)  # the base as an eval.jsonl row (without timesteps)
+    realisations = [base_row, *map(summarize, twins)]
+    rounding = [envelope(list(r)) for r in zip(base, *twins, strict=True)]
     curve = []
     for row in rows:
         pairs = list(zip(base, row["episodes"], strict=True))
         whys = [_worse(envelope([b]), m) for b, m in pairs]
+        beyond = [_worse(r, m) for r, m in zip(rounding, row["episodes"], strict=True)]
         curve.append(
             {
                 "timesteps": row["timesteps"],
@@ -248,16 +256,26 @@ def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None
                 "mean_return": row["mean_reward"],
                 "episodes_with_lower_return": _count(whys, LOWER_RETURN),
                 "falls_where_base_stood": _count(whys, FELL),
+                "episodes_with_lower_return_beyond_rounding": _count(beyond, LOWER_RETURN),
                 "return_difference": paired_interval([m["return"] - b["return"] for b, m in pairs]),
             }
         )
     falls, mean_return = base_row["fall_rate"], base_row["mean_reward"]
+    falls_high = max(r["fall_rate"] for r in realisations)
+    return_low = min(r["mean_reward"] for r in realisations)
     return {
         "base_fall_rate": falls,
         "base_mean_return": mean_return,
         "base_evaluation": base_row,
+        "base_rounding_range": {
+            "fall_rate": [min(r["fall_rate"] for r in realisations), falls_high],
+            "mean_return": [return_low, max(r["mean_reward"] for r in realisations)],
+        },
         "evaluations": curve,
         "curve_never_below_base": all(c["fall_rate"] <= falls and c["mean_return"] >= mean_return for c in curve),
+        "curve_never_below_base_beyond_rounding": all(
+            c["fall_rate"] <= falls_high and c["mean_return"] >= return_low for c in curve
+        ),
     }
 
 
