@@ -29,10 +29,10 @@ above 1).
 envelope**: besides the base alone, its two "rounding twins" run every episode, the base with a
 constant residual of +1e-9 and -1e-9 of the residual's range on every joint (2e-10 of the
 torque limits at ``residual_scale`` 0.2, acting where a gate opens), a change far below floating
-point's reach on any other machine's libraries. These episodes are chaotic: on 30 episodes of
-the gated residual's training distribution such a twin moves the return by more than 0.1 % in
-4-5, lowers it in 5-7 and moves the snap cost of a standing episode by up to 3 %, so an
-episode-by-episode verdict against the one base realisation hinges on rounding.
+point's reach on any other machine's libraries. These episodes are chaotic: on 100 episodes of
+the gated residual's training distribution the twins move the return by more than 0.1 % in 26,
+lower it in 44 and move the snap cost of a standing episode by -2.2 % to +0.6 % (README.md), so
+an episode-by-episode verdict against the one base realisation hinges on rounding.
 ``base_rounding_spread`` reports that spread; ``beyond_rounding`` counts an episode as worse only
 where the agent is worse than every realisation (a fall where all three stood, a return below
 all three, a cost above all three where all stood), with its ``worse_episodes`` and
@@ -45,9 +45,9 @@ returns, and the evaluation episodes with a lower return or a fall where the bas
 ``curve_never_below_base`` holds if no evaluation has a higher fall rate or a lower mean return
 than the base's; ``curve_never_below_base_beyond_rounding`` if none has a higher fall rate
 than every realisation of the base (itself and its two rounding twins) or a lower mean return
-than every one (``base_rounding_range``). ``--figure PNG`` draws the runs' learning curves (``eval.learning_curves``),
-one line per parent directory (an algorithm's seeds), with the base alone on the first run's
-evaluation episodes as the dashed reference.
+than every one (``base_rounding_range``). ``--figure PNG`` draws the runs' learning curves
+(``eval.learning_curves``), one line per parent directory (an algorithm's seeds), with the base
+alone on the first run's evaluation episodes as the dashed reference.
 """
 
 from __future__ import annotations
