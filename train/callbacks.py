@@ -213,9 +213,10 @@ class ResidualWarmStart(BaseCallback):
     (``python -m train.residual_vs_base``'s learning curve). With it (100k critic-only steps) no
     evaluation fell below the base beyond noise, but the mean return still dipped after the
     first actor update (``agents/trials/README.md``, gated-residual-warm-start). That update is
-    small: from a zeroed head, one PPO update of the shipped residual settings moved the mean
-    residual by 8e-4 of its range on average (approximate KL 0.007, so a ``target_kl`` of 0.01
-    does not stop it), but these episodes are chaotic enough that it shows in their returns
+    small: in a one-off probe (ppo.yml's residual settings on gated-residual-snap-weighted's env,
+    from a zeroed head without the critic-only phase) one PPO update moved the mean residual by
+    8e-4 of its range on average (approximate KL 0.007, so a ``target_kl`` of 0.01 does not stop
+    it; in that trial it never bound), but these episodes are chaotic enough that it shows in their returns
     (``train.residual_vs_base``: the base's rounding twins).
 
     Args:

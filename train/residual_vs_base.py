@@ -28,8 +28,10 @@ above 1).
 ``beyond_rounding`` repeats the episode-by-episode check against the base's **rounding
 envelope**: besides the base alone, its two "rounding twins" run every episode, the base with a
 constant residual of +1e-9 and -1e-9 of the residual's range on every joint (2e-10 of the
-torque limits at ``residual_scale`` 0.2, acting where a gate opens), a change far below floating
-point's reach on any other machine's libraries. These episodes are chaotic: on 100 episodes of
+torque limits at ``residual_scale`` 0.2, acting where a gate opens): physically nothing, a stand-in
+for the rounding differences of another machine's libraries, which the dynamics amplify alike
+(on 30 of these episodes constant residuals of 1e-9, 1e-7 and 1e-5 moved the return by more
+than 0.1 % in about as many episodes: 4-5, 4 and 5-7). These episodes are chaotic: on 100 episodes of
 the gated residual's training distribution the twins move the return by more than 0.1 % in 26,
 lower it in 44 and move the snap cost of a standing episode by -2.2 % to +0.6 % (README.md), so
 an episode-by-episode verdict against the one base realisation hinges on rounding.
@@ -59,16 +61,8 @@ from pathlib import Path
 import numpy as np
 
 
-class ZeroResidual:
-    """The base controller alone: a zero residual, with ``LearnedPolicy``'s ``predict``."""
-
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        """Zero residual torques."""
-        return np.zeros(4, dtype=np.float32), None
-
-
 class ConstantResidual:
-    """The same residual on every joint at every step (of the residual's range, in [-1, 1])."""
+    """A constant residual on every joint (of its range, in [-1, 1]), with ``LearnedPolicy``'s ``predict``."""
 
     def __init__(self, value: float) -> None:
         self.action = np.full(4, value, dtype=np.float32)
@@ -78,8 +72,23 @@ class ConstantResidual:
         return self.action.copy(), None
 
 
+class ZeroResidual(ConstantResidual):
+    """The base controller alone: a zero residual."""
+
+    def __init__(self) -> None:
+        super().__init__(0.0)
+
+
 #: The base's rounding twins (module docstring): constant residuals of the residual's range.
 ROUNDING_RESIDUALS = (1e-9, -1e-9)
+
+
+def base_realisations(env, seeds) -> tuple[list[dict], list[list[dict]]]:
+    """The base alone and its rounding twins on the episodes of ``seeds``: (base, [twin, ...])."""
+    from train.callbacks import run_episodes
+
+    base = run_episodes(ZeroResidual(), env, seeds)
+    return base, [run_episodes(ConstantResidual(value), env, seeds) for value in ROUNDING_RESIDUALS]
 
 
 def summary(episodes: list[dict]) -> dict:
@@ -162,12 +171,20 @@ def rounding_spread(base: list[dict], twins: list[list[dict]]) -> dict:
     }
 
 
-def _verdict(pairs: list[tuple[dict, dict]]) -> dict:
-    """``worse_episodes`` and ``never_worse`` over (base envelope, agent episode) pairs."""
+def _verdict(envelopes: list[dict], mine: list[dict], shown: list[dict]) -> dict:
+    """The episode-by-episode check of ``mine`` against the base's ``envelopes``.
+
+    Returns the count of each reason (``COUNT_KEYS``), ``worse_episodes`` (each with the
+    ``shown`` base entry of its episode and the agent's outcome) and ``never_worse``.
+    """
+    whys = [_worse(e, m) for e, m in zip(envelopes, mine, strict=True)]
     worse = [
-        {"seed": m["seed"], "why": why, "base": b, "agent": _outcome(m)} for b, m in pairs if (why := _worse(b, m))
+        {"seed": m["seed"], "why": why, "base": b, "agent": _outcome(m)}
+        for b, m, why in zip(shown, mine, whys, strict=True)
+        if why
     ]
-    return {"worse_episodes": worse, "never_worse": not worse}
+    counts = {key: _count(whys, reason) for reason, key in COUNT_KEYS.items()}
+    return {**counts, "worse_episodes": worse, "never_worse": not worse}
 
 
 def _count(whys: list[list[str]], reason: str) -> int:
@@ -229,18 +246,15 @@ def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None
     """
     import gymnasium as gym
 
-    from train.callbacks import run_episodes, summarize
+    from train.callbacks import summarize
 
     rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines()]
     seeds = tuple(e["seed"] for e in rows[0]["episodes"])
     key = (agent.env_id, json.dumps(agent.env_kwargs, sort_keys=True), seeds)
     base_runs = {} if base_runs is None else base_runs
     if key not in base_runs:
-        env = gym.make(agent.env_id, **agent.env_kwargs)
-        base_runs[key] = [
-            run_episodes(p, env, seeds) for p in (ZeroResidual(), *map(ConstantResidual, ROUNDING_RESIDUALS))
-        ]
-    base, *twins = base_runs[key]
+        base_runs[key] = base_realisations(gym.make(agent.env_id, **agent.env_kwargs), seeds)
+    base, twins = base_runs[key]
     base_row = summarize(base)  # the base as an eval.jsonl row (without timesteps)
     realisations = [base_row, *map(summarize, twins)]
     rounding = [envelope(list(r)) for r in zip(base, *twins, strict=True)]
@@ -296,8 +310,7 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
     agents = [load_agent(d) for d in run_dirs]
     env = gym.make(agents[0].env_id, **(agents[0].env_kwargs if env_kwargs is None else env_kwargs))
     seeds = [EVAL_SEED_BASE + 10_000 + k for k in range(n_episodes)]
-    base = run_episodes(ZeroResidual(), env, seeds)
-    twins = [run_episodes(ConstantResidual(value), env, seeds) for value in ROUNDING_RESIDUALS]
+    base, twins = base_realisations(env, seeds)
     rounding = [envelope(list(r)) for r in zip(base, *twins, strict=True)]
     out = {
         "episodes": n_episodes,
@@ -309,34 +322,26 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
     for run_dir, agent in zip(run_dirs, agents, strict=True):
         mine = run_episodes(agent, env, seeds)
         pairs = list(zip(base, mine, strict=True))
-        whys = [_worse(envelope([b]), m) for b, m in pairs]
+        strict = _verdict([envelope([b]) for b in base], mine, [_outcome(b) for b in base])
         both = [(b, m) for b, m in pairs if not (b["terminated"] or m["terminated"])]
         out[str(run_dir)] = row = {
             **summary(mine),
-            "falls_where_base_stood": _count(whys, FELL),
+            "falls_where_base_stood": strict["falls_where_base_stood"],
             "stands_where_base_fell": sum(b["terminated"] and not m["terminated"] for b, m in pairs),
-            "episodes_with_lower_return": _count(whys, LOWER_RETURN),
+            "episodes_with_lower_return": strict["episodes_with_lower_return"],
             "episodes_the_gate_opened": sum((m["residual_gate_max"] or 0.0) > 0.0 for m in mine),
             "both_stood": len(both),
-            "higher_state_cost_where_both_stood": _count(whys, HIGHER_STATE),
-            "higher_snap_cost_where_both_stood": _count(whys, HIGHER_SNAP),
+            "higher_state_cost_where_both_stood": strict["higher_state_cost_where_both_stood"],
+            "higher_snap_cost_where_both_stood": strict["higher_snap_cost_where_both_stood"],
             "largest_state_cost_ratio_where_both_stood": max(
                 (m["state_cost_m"] / b["state_cost_m"] for b, m in both), default=float("nan")
             ),
             "largest_snap_cost_ratio_where_both_stood": max(
                 (m["snap_cost_m_s4"] / b["snap_cost_m_s4"] for b, m in both), default=float("nan")
             ),
-        }
-        row["worse_episodes"] = [
-            {"seed": b["seed"], "why": why, "base": _outcome(b), "agent": _outcome(m)}
-            for (b, m), why in zip(pairs, whys, strict=True)
-            if why
-        ]
-        row["never_worse"] = not row["worse_episodes"]
-        beyond = _verdict(list(zip(rounding, mine, strict=True)))
-        row["beyond_rounding"] = {
-            **{key: _count([e["why"] for e in beyond["worse_episodes"]], why) for why, key in COUNT_KEYS.items()},
-            **beyond,
+            "worse_episodes": strict["worse_episodes"],
+            "never_worse": strict["never_worse"],
+            "beyond_rounding": _verdict(rounding, mine, rounding),
         }
         row["paired"] = paired(pairs)
         if (Path(run_dir) / "eval.jsonl").is_file():
