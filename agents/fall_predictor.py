@@ -115,7 +115,7 @@ class FallPredictor:
         return out
 
     def logit(self, features: np.ndarray) -> float:
-        """z = w . (x - mean) / scale + b of one feature vector (or of each row of a matrix)."""
+        """The logit z = w . (x - mean) / scale + b of one feature vector (or of each row of a matrix)."""
         return ((np.asarray(features) - self.mean) / self.scale) @ self.weights + self.bias
 
     def predicts_fall(self, frames: list[np.ndarray]) -> tuple[bool, float]:

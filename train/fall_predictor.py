@@ -43,18 +43,24 @@ from scipy.optimize import minimize
 from agents.fall_predictor import FallPredictor, frame, stacked
 
 FIRST_SEED = 100_000  # reset seeds FIRST_SEED .. FIRST_SEED + episodes - 1
-GATED_CARD = Path(__file__).resolve().parent.parent / "agents" / "trained" / "residual-ppo-gated" / "seed-0" / "card.json"
+GATED_CARD = Path(__file__).resolve().parents[1] / "agents" / "trained" / "residual-ppo-gated" / "seed-0" / "card.json"
 FRAMES = 10  # frames per decision
 FRAME_STRIDE = 3  # policy steps between frames: 10 frames span 270 ms at the 10 ms policy period
 L2 = 1e-2
+GATE_OPTIONS = ("gate_com_error", "gate_predictor")
 FOLDS = 5
+
+
+def _base_alone_env(env_kwargs: dict):
+    """The residual env of ``env_kwargs`` without its gate: stepped with a zero residual, the base alone."""
+    from agents.residual import VisoElasticBalanceResidualEnv
+
+    return VisoElasticBalanceResidualEnv(**{k: v for k, v in env_kwargs.items() if k not in GATE_OPTIONS})
 
 
 def decisions(env_kwargs: dict, seeds: list[int], e_on: float) -> list[dict]:
     """The decision of each episode of ``seeds`` whose base CoM error passes ``e_on`` (module docstring)."""
-    from agents.residual import VisoElasticBalanceResidualEnv
-
-    env = VisoElasticBalanceResidualEnv(**{k: v for k, v in env_kwargs.items() if k not in ("gate_com_error", "gate_predictor")})
+    env = _base_alone_env(env_kwargs)
     zero = np.zeros(4, dtype=np.float32)
     rows = []
     for seed in seeds:
@@ -160,9 +166,7 @@ def main(argv: list[str]) -> int:
         with get_context("spawn").Pool(args.jobs) as pool:
             parts = pool.map(_chunk, chunks)
     rows = sorted((r for part in parts for r in part), key=lambda r: r["seed"])
-    from agents.residual import VisoElasticBalanceResidualEnv
-
-    period = VisoElasticBalanceResidualEnv(**{k: v for k, v in env_kwargs.items() if k not in ("gate_com_error", "gate_predictor")}).policy_period
+    period = _base_alone_env(env_kwargs).policy_period
     provenance = {"command": "python -m train.fall_predictor " + " ".join(argv), "env_kwargs": env_kwargs,
                   "episodes": args.episodes, "first_seed": FIRST_SEED, "l2": L2,
                   "collect_wall_s": round(time.perf_counter() - start, 1)}  # fmt: skip
