@@ -136,6 +136,8 @@ def fit(rows: list[dict], e_on: float, policy_period: int, provenance: dict) -> 
         "decisions": len(y), "falls": int(y.sum()), "recoveries": int(stood.sum()),
         "recoveries_with_coulomb": sum(1 for r in rows if not r["fell"] and r["coulomb"] != "off"),
         "falls_flagged": int(np.sum(fitted[~stood] > threshold)),
+        "recovery_seeds": [r["seed"] for r in rows if not r["fell"]],
+        "flagged_fall_seeds": [r["seed"] for r, z_i in zip(rows, fitted, strict=True) if r["fell"] and z_i > threshold],
         "cross_validation": {
             "folds": FOLDS, "auc": round(_auc(oof_fall, oof_stood), 4),
             "falls_flagged_with_no_recovery_flagged": int(np.sum(oof_fall > oof_stood.max())),
