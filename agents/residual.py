@@ -32,6 +32,16 @@ base holds the CoM within e_on (the torques are then the base's, bit for bit), t
 residual from e_full on, a linear ramp between. ``info["residual_gate"]`` is the mean g over
 the step's period and ``info["residual_gate_max"]`` the episode's largest g so far.
 
+**Predicted-fall gate** (``gate_predictor``, a predictor name or .json path, default None; needs
+``gate_com_error``). The CoM-error gate also opens in the episodes the base recovers from alone
+(``docs/residual.md`` section 4). With a ``agents.fall_predictor.FallPredictor`` the gate stays
+shut (g = 0) until the end of the first policy step that ends with |c_hat - c*| > e_on; there
+the predictor decides once, on the frames of the policy steps so far: fall predicted, and g
+follows the ramp above for the rest of the episode; recovery predicted, and g stays 0 to the end
+(the episode is then the base's bit for bit). The predictor must have been fitted for the same
+e_on and policy period. ``info["gate_decision"]`` is None before the decision and then
+{"time" [s], "logit", "fall_predicted"}.
+
 The base gain set follows the ground (``BASE_GAIN_SCHEDULE``, on the nominal stiffness of the
 episode): TSID-Adm set 2 (w_u = 1e-8) on soft ground (alpha < 0.03), set 4 (1e-10) on medium
 ground (alpha < 0.3) and set 5 (1e-11) on stiffer ground: in the reproduction of the paper's
@@ -57,6 +67,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.controller_policy import ControllerPolicy
+from agents.fall_predictor import FallPredictor, frame
 from viscobal_env.actions import ActionMap
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
 from viscobal_env.config import CONTROL_PERIOD
@@ -94,6 +105,7 @@ class ResidualControllerWrapper(gym.Wrapper):
         smoothing_hz: cut-off of the residual's 1 kHz low-pass [Hz], or None for none.
         gate_com_error: (e_on, e_full) [m], 0 <= e_on < e_full <= 1, the gate on the base's
             estimated CoM error (module docstring), or None (the residual always acts).
+        gate_predictor: a ``FallPredictor`` name or .json path (module docstring), or None.
     """
 
     def __init__(
@@ -104,6 +116,7 @@ class ResidualControllerWrapper(gym.Wrapper):
         policy_period: int = 10,
         smoothing_hz: float | None = 10.0,
         gate_com_error: tuple[float, float] | None = None,
+        gate_predictor: str | None = None,
     ):
         super().__init__(env)
         config = {**DEFAULT_BASE, **mapping("base_controller", base_controller, DEFAULT_BASE)}
@@ -130,8 +143,32 @@ class ResidualControllerWrapper(gym.Wrapper):
             self._smoother = ActionMap("torque", smoothing="lowpass", smoothing_hz=smoothing_hz, dt=CONTROL_PERIOD)
         self.smoothing_hz = smoothing_hz
         self.gate_com_error = None if gate_com_error is None else _check_gate(gate_com_error)
+        self.gate_predictor = gate_predictor
+        self._predictor = None if gate_predictor is None else self._check_predictor(gate_predictor)
         self._gate_max = 0.0
         self._obs = None
+        self._frames: list[np.ndarray] = []
+        self._decision: dict[str, Any] | None = None
+
+    def _check_predictor(self, name: str) -> FallPredictor:
+        """The ``FallPredictor`` of ``gate_predictor``, fitted for this gate's e_on and policy period."""
+        if self.gate_com_error is None:
+            raise ConfigError(
+                f"gate_predictor must come with gate_com_error (the ramp the gate follows once opened, [m]), "
+                f"got gate_predictor {name!r} and gate_com_error None"
+            )
+        predictor = FallPredictor.load(name)
+        if abs(predictor.e_on - self.gate_com_error[0]) > 1e-12:
+            raise ConfigError(
+                f"gate_com_error's e_on must be the CoM error gate_predictor {name!r} decides at "
+                f"({predictor.e_on} m), got {self.gate_com_error[0]} m"
+            )
+        if predictor.policy_period != self.policy_period:
+            raise ConfigError(
+                f"policy_period must be the one gate_predictor {name!r} was fitted at "
+                f"({predictor.policy_period} control steps), got {self.policy_period}"
+            )
+        return predictor
 
     def reset(self, **kwargs):
         """Reset the env, the residual filter and the base controller (and its EKF)."""
@@ -142,6 +179,8 @@ class ResidualControllerWrapper(gym.Wrapper):
         self._first = True
         self._smoother.reset(np.zeros(4), np.zeros(4), np.zeros(4))
         self._gate_max = 0.0
+        self._frames = []
+        self._decision = None
         info = {
             **info,
             "base_controller": {**self.base_config, "episode_estimator": self.base.estimator},
@@ -149,6 +188,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             "policy_period": self.policy_period,
             "smoothing_hz": self.smoothing_hz,
             "gate_com_error": None if self.gate_com_error is None else list(self.gate_com_error),
+            "gate_predictor": self.gate_predictor,
         }
         return obs, info
 
@@ -158,8 +198,19 @@ class ResidualControllerWrapper(gym.Wrapper):
             return 1.0
         if self.base.failures[0] is not None:
             return 0.0
+        if self._predictor is not None and not (self._decision is not None and self._decision["fall_predicted"]):
+            return 0.0
         e_on, e_full = self.gate_com_error
         return min(max((self.base.com_error() - e_on) / (e_full - e_on), 0.0), 1.0)
+
+    def _decide(self, obs: np.ndarray, time: float, ended: bool) -> None:
+        """Record this policy step's frame; at the first that ends above e_on, the predictor's decision."""
+        keep = (self._predictor.frames - 1) * self._predictor.frame_stride + 1
+        self._frames.append(frame(obs, self.base))
+        del self._frames[:-keep]
+        if self._decision is None and not ended and self.base.com_error() > self.gate_com_error[0]:
+            fall, logit = self._predictor.predicts_fall(self._frames)
+            self._decision = {"time": time, "logit": logit, "fall_predicted": fall}
 
     def step(self, action):
         """Hold the residual for ``policy_period`` ms on top of the base; rewards summed."""
@@ -189,6 +240,8 @@ class ResidualControllerWrapper(gym.Wrapper):
             if terminated or truncated:
                 break
         self._gate_max = max(self._gate_max, gate_peak)
+        if self._predictor is not None:
+            self._decide(obs, info["time"], terminated or truncated)
         info = {
             **info,
             **sums,
@@ -197,6 +250,8 @@ class ResidualControllerWrapper(gym.Wrapper):
             "residual_gate": gate_sum / steps,
             "residual_gate_max": self._gate_max,
         }
+        if self._predictor is not None:
+            info["gate_decision"] = self._decision
         failure = self.base.failures[0]
         if failure is not None:
             info["termination_reason"] = f"controller-failed: base controller {failure}"
@@ -208,7 +263,7 @@ class VisoElasticBalanceResidualEnv(gym.Env):
 
     A plain ``gym.Env`` that owns the wrapped env (so that it is its own ``unwrapped``, as
     Gymnasium's checker expects of a registered env). Keyword arguments: ``base_controller``,
-    ``residual_scale``, ``policy_period``, ``smoothing_hz``, ``gate_com_error`` (see the wrapper)
+    ``residual_scale``, ``policy_period``, ``smoothing_hz``, ``gate_com_error``, ``gate_predictor`` (see the wrapper)
     and every ``VisoElasticBalanceEnv`` argument except ``OWNED_ENV_OPTIONS``.
     """
 
@@ -221,6 +276,7 @@ class VisoElasticBalanceResidualEnv(gym.Env):
         policy_period: int = 10,
         smoothing_hz: float | None = 10.0,
         gate_com_error: tuple[float, float] | None = None,
+        gate_predictor: str | None = None,
         **env_kwargs,
     ):
         owned = sorted(set(env_kwargs) & set(OWNED_ENV_OPTIONS))
@@ -231,7 +287,7 @@ class VisoElasticBalanceResidualEnv(gym.Env):
             )
         self.inner = ResidualControllerWrapper(
             VisoElasticBalanceEnv(**env_kwargs), base_controller, residual_scale, policy_period, smoothing_hz,
-            gate_com_error,
+            gate_com_error, gate_predictor,
         )  # fmt: skip
         base = self.inner.env
         self.action_space = base.action_space

@@ -196,12 +196,15 @@ def test_hostile_actions_and_one_compiled_signature():
     assert len(ek.env_batch_step.signatures) == 1, ek.env_batch_step.signatures
 
 
+RESIDUAL_ARGS = ["base_controller", "residual_scale", "gate_com_error", "gate_predictor"]
+
+
 def test_hostile_residual_arguments():
     rng = np.random.default_rng(11)
     pool = [*HOSTILE, {"controller": "tsid-rigid"}, {"gain_index": 9}, {"controller": "pd"}, {"estimator": "x"}]
     outcomes = {"accepted": 0, "rejected": 0}
     for _ in range(60):
-        kwargs = {_draw(rng, ["base_controller", "residual_scale", "gate_com_error"]): _draw(rng, pool)}
+        kwargs = {_draw(rng, RESIDUAL_ARGS): _draw(rng, pool)}
         try:
             env = VisoElasticBalanceResidualEnv(**kwargs)
         except Exception as exc:  # noqa: BLE001 - the type is what is checked
