@@ -185,3 +185,26 @@ def test_the_shipped_predictor_leaves_a_recovery_of_its_data_to_the_base():
     assert not base_fell and not gated_fell
     assert np.array_equal(base, gated)
     assert info["gate_decision"]["fall_predicted"] is False and info["residual_gate_max"] == 0.0
+
+
+def test_episode_records_carry_the_decision_and_the_comparison_counts_it(tmp_path):
+    from agents.residual import VisoElasticBalanceResidualEnv
+    from train.callbacks import run_episodes
+    from train.residual_vs_base import ZeroResidual, _decisions
+
+    env = VisoElasticBalanceResidualEnv(residual_scale=0.05, gate_com_error=(0.0, 0.001), episode_duration=0.2,
+                                        gate_predictor=_constant_predictor(tmp_path, fall=False))  # fmt: skip
+    (episode,) = run_episodes(ZeroResidual(), env, [3])
+    assert episode["gate_decision"] == {"time": pytest.approx(0.01), "logit": -1.0, "fall_predicted": False}
+    assert run_episodes(ZeroResidual(), VisoElasticBalanceResidualEnv(episode_duration=0.05), [3])[0][
+        "gate_decision"
+    ] is None  # fmt: skip
+    base = [{"terminated": t} for t in (True, False, True, False, True)]
+    decisions = [None, {"fall_predicted": True}, {"fall_predicted": True}, {"fall_predicted": False},
+                 {"fall_predicted": False}]  # fmt: skip
+    mine = [{"gate_decision": d} for d in decisions]
+    assert _decisions(base, mine) == {
+        "gate_decisions": 4, "predicted_falls": 2, "predicted_falls_where_base_stood": 1,
+        "predicted_recoveries_where_base_fell": 1,
+    }  # fmt: skip
+    assert _decisions(base, [{"gate_decision": None}] * 5) == {}

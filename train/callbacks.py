@@ -67,7 +67,9 @@ def run_episodes(policy, env, seeds) -> list[dict[str, Any]]:
         one dict per episode: seed, return (sum of raw rewards), length [steps], terminated
         (ended before the time limit), reason (the env's ``termination_reason``), state_cost_m,
         snap_cost_m_s4 (from the last step's info; None if the env does not report them),
-        residual_gate_max (the residual env's largest gate opening of the episode, else None).
+        residual_gate_max (the residual env's largest gate opening of the episode, else None),
+        gate_decision (a predicted-fall gate's decision, ``agents.residual``; None without one or
+        if it never decided).
     """
     out = []
     for seed in seeds:
@@ -89,6 +91,7 @@ def run_episodes(policy, env, seeds) -> list[dict[str, Any]]:
                 "state_cost_m": _finite_or_none(info.get("episode_state_cost", math.nan)),
                 "snap_cost_m_s4": _finite_or_none(info.get("episode_snap_cost", math.nan)),
                 "residual_gate_max": info.get("residual_gate_max"),  # the residual env's gate, else None
+                "gate_decision": info.get("gate_decision"),
             }
         )
     return out

@@ -6,16 +6,18 @@
 
 runs the residual env of the first agent's card (its training distribution; ``--env-kwargs``
 another) for ``n`` fresh episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a
-training or evaluation episode) once with a zero residual -- the base controller alone -- and once per agent, and prints
-per policy: the fall rate, the mean return, the mean state cost of the episodes that stood, the
-median snap cost, and per agent the episodes where it fell while the base stood (and the
-reverse), those where its return is lower, those where its gate opened (a gated residual:
-elsewhere it is the base bit for bit), and, over the episodes both stood, how many have a higher
-state or snap cost and the largest ratio of each to the base's. ``never_worse`` is the verdict
-of that check, episode by episode: no fall where the base stood, no lower return, and, where
-both stood, neither cost higher than the base's; ``worse_episodes`` lists the episodes that
-break it, each with both outcomes. This is the check behind "never worse than its base" in
-README.md.
+training or evaluation episode) once with a zero residual -- the base controller alone -- and
+once per agent, every agent in that one env, and prints per policy: the fall rate, the mean
+return, the mean state cost of the episodes that stood, the median snap cost, and per agent the
+episodes where it fell while the base stood (and the reverse), those where its return is lower,
+those where its gate opened (a gated residual: elsewhere it is the base bit for bit; with a
+predicted-fall gate also its decisions, the predicted falls and how many of them the base
+stood, and the predicted recoveries the base fell in), and, over the episodes both stood, how
+many have a higher state or snap cost and the largest ratio of each to the base's.
+``never_worse`` is the verdict of that check, episode by episode: no fall where the base stood,
+no lower return, and, where both stood, neither cost higher than the base's; ``worse_episodes``
+lists the episodes that break it, each with both outcomes. This is the check behind "never
+worse than its base" in README.md.
 
 ``paired`` asks the same of the episode set rather than of each episode: the agent-minus-base
 difference per episode, its mean and a 95 % paired bootstrap interval (percentile, 10,000
@@ -330,6 +332,7 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
             "stands_where_base_fell": sum(b["terminated"] and not m["terminated"] for b, m in pairs),
             "episodes_with_lower_return": strict["episodes_with_lower_return"],
             "episodes_the_gate_opened": sum((m["residual_gate_max"] or 0.0) > 0.0 for m in mine),
+            **_decisions(base, mine),
             "both_stood": len(both),
             "higher_state_cost_where_both_stood": strict["higher_state_cost_where_both_stood"],
             "higher_snap_cost_where_both_stood": strict["higher_snap_cost_where_both_stood"],
@@ -347,6 +350,20 @@ def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None
         if (Path(run_dir) / "eval.jsonl").is_file():
             row["learning_curve"] = curve_against_base(run_dir, agent, base_runs)
     return out
+
+
+def _decisions(base: list[dict], mine: list[dict]) -> dict:
+    """A predicted-fall gate's decisions (``agents.residual``) against the base's outcomes ({} without one)."""
+    decided = [(b, m["gate_decision"]) for b, m in zip(base, mine, strict=True) if m["gate_decision"] is not None]
+    if not decided:
+        return {}
+    fall = [b for b, d in decided if d["fall_predicted"]]
+    return {
+        "gate_decisions": len(decided),
+        "predicted_falls": len(fall),
+        "predicted_falls_where_base_stood": sum(not b["terminated"] for b in fall),
+        "predicted_recoveries_where_base_fell": sum(b["terminated"] for b, d in decided if not d["fall_predicted"]),
+    }
 
 
 def plot_curves(run_dirs: list[str | Path], out: dict, path: str | Path) -> Path:
