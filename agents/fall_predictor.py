@@ -99,7 +99,10 @@ class FallPredictor:
         path = Path(name_or_path) if name_or_path.endswith(".json") else PREDICTOR_DIR / f"{name_or_path}.json"
         if not path.is_file():
             shipped = sorted(p.stem for p in PREDICTOR_DIR.glob("*.json"))
-            raise ConfigError(f"gate_predictor {name_or_path!r}: no file {path} (shipped predictors: {shipped})")
+            raise ConfigError(
+                f"gate_predictor must name a shipped predictor {shipped} or a .json file, got {name_or_path!r} "
+                f"(no file {path})"
+            )
         data = json.loads(path.read_text())
         missing = [key for key in FIELDS if key not in data]
         if missing:
