@@ -208,3 +208,12 @@ def test_episode_records_carry_the_decision_and_the_comparison_counts_it(tmp_pat
         "predicted_recoveries_where_base_fell": 1,
     }  # fmt: skip
     assert _decisions(base, [{"gate_decision": None}] * 5) == {}
+
+
+def test_check_counts_what_a_predictor_flags_on_fresh_decisions(tmp_path):
+    from train.fall_predictor import check
+
+    predictor = FallPredictor.load(_constant_predictor(tmp_path, fall=True))
+    rows = [{"seed": k, "fell": k != 2, "features": np.zeros(10 * FRAME_SIZE)} for k in range(4)]
+    assert check(predictor, rows) == {"decisions": 4, "falls": 3, "recoveries": 1, "falls_flagged": 3,
+                                      "recoveries_flagged": 1, "recovery_seeds_flagged": [2]}  # fmt: skip

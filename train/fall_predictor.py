@@ -25,6 +25,9 @@ file's ``"training"`` entry records the data, the counts and the cross-validatio
 decision scoring above a recovery one), the falls flagged out of fold at the out-of-fold threshold
 and at the 95th percentile of the recoveries (1 in 20 recoveries would open the gate).
 
+``--check NAME --first-seed S`` runs a fitted predictor's decisions on fresh episodes of its own
+distribution instead (no fit): how many falls and recoveries it flags there.
+
 Deterministic (fixed seeds, one data order); 3000 episodes take ~25 min of one core (~4 s per
 standing episode, ~0.2 s per fall), so ``--jobs 2`` halves it.
 """
@@ -147,27 +150,61 @@ def fit(rows: list[dict], e_on: float, policy_period: int, provenance: dict) -> 
     return FallPredictor(FRAMES, FRAME_STRIDE, policy_period, e_on, mean, scale, w, b, threshold, training)
 
 
-def main(argv: list[str]) -> int:
-    """``python -m train.fall_predictor OUT.json [--episodes N] [--jobs J] [--e-on M] [--env-kwargs JSON]``."""
-    parser = argparse.ArgumentParser(prog="python -m train.fall_predictor", description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path)
-    parser.add_argument("--episodes", type=int, default=3000)
-    parser.add_argument("--jobs", type=int, default=1)
-    parser.add_argument("--e-on", type=float, default=0.035, help="the gate's e_on [m]")
-    parser.add_argument("--env-kwargs", type=json.loads, default=None, help="the residual env's kwargs (JSON)")
-    args = parser.parse_args(argv)
-    env_kwargs = args.env_kwargs if args.env_kwargs is not None else json.loads(GATED_CARD.read_text())["env_kwargs"]
-    seeds = list(range(FIRST_SEED, FIRST_SEED + args.episodes))
-    start = time.perf_counter()
-    chunks = [(env_kwargs, seeds[j :: args.jobs], args.e_on) for j in range(args.jobs)]
-    if args.jobs == 1:
+def collect(env_kwargs: dict, seeds: list[int], e_on: float, jobs: int) -> list[dict]:
+    """``decisions`` over ``seeds`` in ``jobs`` processes, in seed order."""
+    chunks = [(env_kwargs, seeds[j::jobs], e_on) for j in range(jobs)]
+    if jobs == 1:
         parts = [_chunk(chunks[0])]
     else:
         from multiprocessing import get_context
 
-        with get_context("spawn").Pool(args.jobs) as pool:
+        with get_context("spawn").Pool(jobs) as pool:
             parts = pool.map(_chunk, chunks)
-    rows = sorted((r for part in parts for r in part), key=lambda r: r["seed"])
+    return sorted((r for part in parts for r in part), key=lambda r: r["seed"])
+
+
+def check(predictor: FallPredictor, rows: list[dict]) -> dict:
+    """The predictor's decisions on ``decisions`` rows it was not fitted on, against the base's outcomes."""
+    flagged = [r for r in rows if predictor.logit(r["features"]) > predictor.threshold]
+    return {
+        "decisions": len(rows),
+        "falls": sum(r["fell"] for r in rows),
+        "recoveries": sum(not r["fell"] for r in rows),
+        "falls_flagged": sum(r["fell"] for r in flagged),
+        "recoveries_flagged": sum(not r["fell"] for r in flagged),
+        "recovery_seeds_flagged": [r["seed"] for r in flagged if not r["fell"]],
+    }
+
+
+def main(argv: list[str]) -> int:
+    """``python -m train.fall_predictor OUT.json [--episodes N] [--jobs J] [--e-on M] [--env-kwargs JSON]``.
+
+    With ``--check NAME --first-seed S``: no fit; the decisions of predictor NAME (a name or a
+    .json path) on ``episodes`` fresh episodes from reset seed S of its own distribution, printed.
+    """
+    parser = argparse.ArgumentParser(prog="python -m train.fall_predictor", description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path, nargs="?")
+    parser.add_argument("--episodes", type=int, default=3000)
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--e-on", type=float, default=0.035, help="the gate's e_on [m]")
+    parser.add_argument("--env-kwargs", type=json.loads, default=None, help="the residual env's kwargs (JSON)")
+    parser.add_argument("--check", default=None, help="a fitted predictor to check on fresh episodes")
+    parser.add_argument("--first-seed", type=int, default=None, help="the first reset seed of --check's episodes")
+    args = parser.parse_args(argv)
+    if args.check is not None:
+        predictor = FallPredictor.load(args.check)
+        if args.first_seed is None or args.first_seed < FIRST_SEED + predictor.training.get("episodes", 0):
+            parser.error("--check needs --first-seed past the predictor's own seeds")
+        seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+        rows = collect(predictor.training["env_kwargs"], seeds, predictor.e_on, args.jobs)
+        print(json.dumps({"predictor": args.check, "episodes": args.episodes, "first_seed": args.first_seed,
+                          **check(predictor, rows)}, indent=1))  # fmt: skip
+        return 0
+    if args.out is None:
+        parser.error("give the output .json (or --check NAME)")
+    env_kwargs = args.env_kwargs if args.env_kwargs is not None else json.loads(GATED_CARD.read_text())["env_kwargs"]
+    start = time.perf_counter()
+    rows = collect(env_kwargs, list(range(FIRST_SEED, FIRST_SEED + args.episodes)), args.e_on, args.jobs)
     period = _base_alone_env(env_kwargs).policy_period
     provenance = {"command": "python -m train.fall_predictor " + " ".join(argv), "env_kwargs": env_kwargs,
                   "episodes": args.episodes, "first_seed": FIRST_SEED, "l2": L2,
