@@ -151,14 +151,17 @@ def test_the_gated_residual_is_its_base_bit_for_bit_where_the_base_is_comfortabl
 
 
 def test_every_shipped_agent_file_is_package_data():
-    """A non-editable install carries the agents that ``viscobal reproduce --agents`` scores."""
+    """A non-editable install carries the agents that ``viscobal reproduce --agents`` scores, and the predictors."""
     import tomllib
+
+    from agents.fall_predictor import PREDICTOR_DIR
 
     root = Path(__file__).parents[1]
     globs = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["agents"]
     packaged = {path for pattern in globs for path in (root / "agents").glob(pattern)}
-    shipped = {path for path in TRAINED.rglob("*") if path.is_file()}
-    assert shipped and shipped == packaged
+    predictors = set(PREDICTOR_DIR.glob("*.json"))
+    shipped = {path for path in TRAINED.rglob("*") if path.is_file()} | predictors
+    assert predictors and shipped and shipped == packaged
 
 
 def test_the_rounding_envelope_forgives_what_a_twin_of_the_base_also_does():
