@@ -145,6 +145,9 @@ class ResidualControllerWrapper(gym.Wrapper):
         self.gate_com_error = None if gate_com_error is None else _check_gate(gate_com_error)
         self.gate_predictor = gate_predictor
         self._predictor = None if gate_predictor is None else self._check_predictor(gate_predictor)
+        # policy-step frames the predictor reads back (its oldest is frames - 1 strides before the newest)
+        predictor = self._predictor
+        self._frames_kept = 0 if predictor is None else (predictor.frames - 1) * predictor.frame_stride + 1
         self._gate_max = 0.0
         self._obs = None
         self._frames: list[np.ndarray] = []
@@ -205,9 +208,8 @@ class ResidualControllerWrapper(gym.Wrapper):
 
     def _decide(self, obs: np.ndarray, time: float, ended: bool) -> None:
         """Record this policy step's frame; at the first that ends above e_on, the predictor's decision."""
-        keep = (self._predictor.frames - 1) * self._predictor.frame_stride + 1
         self._frames.append(frame(obs, self.base))
-        del self._frames[:-keep]
+        del self._frames[: -self._frames_kept]
         if self._decision is None and not ended and self.base.com_error() > self.gate_com_error[0]:
             fall, logit = self._predictor.predicts_fall(self._frames)
             self._decision = {"time": time, "logit": logit, "fall_predicted": fall}

@@ -105,15 +105,21 @@ def test_the_residual_env_checks_its_predictor_against_its_gate(tmp_path):
         VisoElasticBalanceResidualEnv(gate_com_error=(0.035, 0.07), gate_predictor=path, policy_period=5)
 
 
-def test_a_predicted_recovery_keeps_the_gate_shut_for_the_whole_episode(tmp_path):
-    """The gate of test_env's open-gate test (0 to 1 mm), but a predictor that always foresees a recovery."""
+def _base_and_gated(tmp_path, fall: bool):
+    """The base alone and the gate of test_env's open-gate test (0 to 1 mm) with a constant predictor, reset alike."""
     from agents.residual import VisoElasticBalanceResidualEnv
 
     base = VisoElasticBalanceResidualEnv(residual_scale=0.05)
     gated = VisoElasticBalanceResidualEnv(residual_scale=0.05, gate_com_error=(0.0, 0.001),
-                                          gate_predictor=_constant_predictor(tmp_path, fall=False))  # fmt: skip
+                                          gate_predictor=_constant_predictor(tmp_path, fall=fall))  # fmt: skip
     base.reset(seed=3, options={"scenario": "soft"})
     _, info = gated.reset(seed=3, options={"scenario": "soft"})
+    return base, gated, info
+
+
+def test_a_predicted_recovery_keeps_the_gate_shut_for_the_whole_episode(tmp_path):
+    """A predictor that always foresees a recovery: the gate never opens."""
+    base, gated, info = _base_and_gated(tmp_path, fall=False)
     assert info["gate_predictor"].endswith("always-recover.json")
     for _ in range(50):
         obs_b, reward_b, *_ = base.step(ZERO)
@@ -124,13 +130,7 @@ def test_a_predicted_recovery_keeps_the_gate_shut_for_the_whole_episode(tmp_path
 
 
 def test_a_predicted_fall_opens_the_gate_from_the_next_policy_step(tmp_path):
-    from agents.residual import VisoElasticBalanceResidualEnv
-
-    base = VisoElasticBalanceResidualEnv(residual_scale=0.05)
-    gated = VisoElasticBalanceResidualEnv(residual_scale=0.05, gate_com_error=(0.0, 0.001),
-                                          gate_predictor=_constant_predictor(tmp_path, fall=True))  # fmt: skip
-    base.reset(seed=3, options={"scenario": "soft"})
-    _, info = gated.reset(seed=3, options={"scenario": "soft"})
+    base, gated, _ = _base_and_gated(tmp_path, fall=True)
     obs_b, *_ = base.step(ZERO)
     obs_g, _, _, _, info = gated.step(np.full(4, 0.1, dtype=np.float32))
     assert np.array_equal(obs_b, obs_g) and info["residual_gate"] == 0.0  # shut until the decision

@@ -28,8 +28,9 @@ and at the 95th percentile of the recoveries (1 in 20 recoveries would open the 
 ``--check NAME --first-seed S`` runs a fitted predictor's decisions on fresh episodes of its own
 distribution instead (no fit): how many falls and recoveries it flags there.
 
-Deterministic (fixed seeds, one data order); 3000 episodes take ~25 min of one core (~4 s per
-standing episode, ~0.2 s per fall), so ``--jobs 2`` halves it.
+Deterministic (fixed seeds, one data order); 3000 episodes take ~25 min of one core (measured:
+1500 of them in 740 s on one core, the standing episodes being the long ones), so ``--jobs 2``
+halves it.
 """
 
 from __future__ import annotations
@@ -44,9 +45,9 @@ import numpy as np
 from scipy.optimize import minimize
 
 from agents.fall_predictor import FallPredictor, frame, stacked
+from train.residual_sensitivity import GATED_CARD
 
 FIRST_SEED = 100_000  # reset seeds FIRST_SEED .. FIRST_SEED + episodes - 1
-GATED_CARD = Path(__file__).resolve().parents[1] / "agents" / "trained" / "residual-ppo-gated" / "seed-0" / "card.json"
 FRAMES = 10  # frames per decision
 FRAME_STRIDE = 3  # policy steps between frames: 10 frames span 270 ms at the 10 ms policy period
 L2 = 1e-2
