@@ -173,6 +173,33 @@ def test_residual_ppo_smoke(tmp_path):
     assert rows[0]["episodes"][0]["return"] == base[0]["return"]
 
 
+def test_eval_env_kwargs_evaluate_in_another_setting_and_stay_with_the_run(ppo_run, tmp_path, capsys):
+    """``--eval-env-kwargs`` replaces keys of the training env in the evaluation env only, and is recorded."""
+    short = 50  # evaluation episodes of 50 steps, training ones of EPISODE_STEPS
+    args = [*TINY_PPO, "--eval-env-kwargs", f"max_episode_steps={short}", "--eval-freq", "1024", "--eval-episodes", "2"]
+    assert _train(tmp_path, *args) == 0
+    run_dir = tmp_path / "ppo" / "seed-0"
+    card = json.loads((run_dir / "card.json").read_text())
+    assert card["env_kwargs"] == {"max_episode_steps": EPISODE_STEPS}
+    assert card["eval"]["env_kwargs"] == {"max_episode_steps": short}
+    assert card["settings"]["eval_env_kwargs"] == {"max_episode_steps": short}
+    assert "--eval-env-kwargs" in card["argv"]
+    rows = _eval_rows(run_dir)
+    assert all(e["length"] == short and not e["terminated"] for row in rows for e in row["episodes"])
+
+    # the training itself is the run without the option: same training episodes, same policy
+    def episodes(run):  # return and length of every training episode
+        return [line.split(",")[:2] for line in (run / "logs/from-0/monitor.csv").read_text().splitlines()[2:]]
+
+    assert episodes(run_dir) == episodes(ppo_run) != []
+    obs, _ = gym.make("VisoElasticBalance-v0").reset(seed=0)
+    np.testing.assert_array_equal(load_agent(run_dir).predict(obs)[0], load_agent(ppo_run).predict(obs)[0])
+    assert _train(tmp_path, "--resume", "--eval-env-kwargs", "max_episode_steps=60", "--no-progress-bar") == 2
+    assert "eval_env_kwargs = {'max_episode_steps': 60} differs from the run's card" in capsys.readouterr().err
+    assert _train(tmp_path / "bad", *TINY_PPO, "--eval-env-kwargs", "stiffness_range=[2,1]") == 2
+    assert "--eval-env-kwargs: " in capsys.readouterr().err and not (tmp_path / "bad" / "ppo").exists()
+
+
 def _pendulum_ppo(seed: int = 0):
     from stable_baselines3 import PPO
 

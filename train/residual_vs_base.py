@@ -44,7 +44,8 @@ all three, a cost above all three where all stood), with its ``worse_episodes`` 
 
 ``learning_curve`` reads the same question along training: each evaluation of the run's
 ``eval.jsonl`` (its fixed evaluation episodes, ``train.callbacks``) against the base alone on
-those episodes (recomputed here, with the card's env settings): the fall rates, the mean
+those episodes (recomputed here, in the env the run was evaluated in: the card's evaluation
+env settings, ``viscobal train --eval-env-kwargs``, else its training env's): the fall rates, the mean
 returns, and the evaluation episodes with a lower return or a fall where the base stood.
 ``curve_never_below_base`` holds if no evaluation has a higher fall rate or a lower mean return
 than the base's; ``curve_never_below_base_beyond_rounding`` if none has a higher fall rate
@@ -240,6 +241,11 @@ def paired(pairs: list[tuple[dict, dict]]) -> dict:
     return out
 
 
+def evaluation_env_kwargs(agent) -> dict:
+    """The kwargs of the env the run's learning curve was evaluated in (its card's, else the training env's)."""
+    return agent.card.get("eval", {}).get("env_kwargs", agent.env_kwargs)
+
+
 def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None) -> dict:
     """The run's evaluations along training against the base alone on the same episodes (module docstring).
 
@@ -252,10 +258,11 @@ def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None
 
     rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines()]
     seeds = tuple(e["seed"] for e in rows[0]["episodes"])
-    key = (agent.env_id, json.dumps(agent.env_kwargs, sort_keys=True), seeds)
+    env_kwargs = evaluation_env_kwargs(agent)
+    key = (agent.env_id, json.dumps(env_kwargs, sort_keys=True), seeds)
     base_runs = {} if base_runs is None else base_runs
     if key not in base_runs:
-        base_runs[key] = base_realisations(gym.make(agent.env_id, **agent.env_kwargs), seeds)
+        base_runs[key] = base_realisations(gym.make(agent.env_id, **env_kwargs), seeds)
     base, twins = base_runs[key]
     base_row = summarize(base)  # the base as an eval.jsonl row (without timesteps)
     realisations = [base_row, *map(summarize, twins)]

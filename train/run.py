@@ -19,7 +19,11 @@ the model is built, and training env i of segment k (k = 0 for a fresh run, +1 p
 ``--resume``) resets first with seed ``s * 2**32 + k * 2**16 + i``, so runs of different seeds
 never share an env stream (SB3's default, seed + i, makes seeds 0 and 1 share 7 of 8 streams
 when n_envs = 8); a resumed segment reseeds the global generators from (s, k).
-Evaluation episodes use their own fixed seeds (``train.callbacks.EVAL_SEED_BASE``). Same
+Evaluation episodes use their own fixed seeds (``train.callbacks.EVAL_SEED_BASE``) and the
+training env's kwargs, or those kwargs updated by ``eval_env_kwargs`` (``--eval-env-kwargs``):
+a policy trained in one setting and deployed in another (e.g. a residual trained under the
+CoM-error gate and deployed under the predicted-fall gate, ``gate_predictor``) gets its learning
+curve in the setting it is deployed in. Same
 settings and seed on the same machine and versions give a bit-identical run (``torch`` with
 one thread); a resumed run is not bit-identical to an uninterrupted one (a PPO rollout cut by
 the checkpoint restarts, the generators restart).
@@ -60,7 +64,7 @@ MAX_SEED = 2**30 - 1
 #: Most training envs and resumed segments a run may have (each indexes 16 bits of the env seed).
 MAX_ENVS = MAX_SEGMENTS = 2**16 - 1
 #: The settings a resumed run must share with its card (those left out are taken from it).
-RESUME_SETTINGS = ("env_kwargs", "n_envs", "hyperparams_file", "params")
+RESUME_SETTINGS = ("env_kwargs", "eval_env_kwargs", "n_envs", "hyperparams_file", "params")
 
 
 def configure_torch(threads: int) -> None:
@@ -95,6 +99,8 @@ class RunConfig:
         timesteps: total environment steps of the run (a resumed run continues up to it; None
             resumes up to the card's target).
         env_kwargs: keyword arguments of ``gym.make(env_id, ...)``, ``max_episode_steps`` included.
+        eval_env_kwargs: keys of ``env_kwargs`` replaced (or added) in the evaluation env only;
+            None or {}: evaluate in the training env.
         n_envs: training envs.
         hyperparams: a zoo-format YAML file; None for the shipped one.
         params: entry keys overridden (``--params``).
@@ -111,6 +117,7 @@ class RunConfig:
     out: Path
     timesteps: int | None = None
     env_kwargs: dict[str, Any] | None = None
+    eval_env_kwargs: dict[str, Any] | None = None
     n_envs: int | None = None
     hyperparams: Path | None = None
     params: dict[str, Any] | None = None
@@ -137,6 +144,7 @@ class Plan:
     hyperparams: Hyperparams
     hyperparams_file: Path | None  # as given (None: shipped), for the card and the command
     env_kwargs: dict[str, Any]
+    eval_overrides: dict[str, Any]  # keys of env_kwargs replaced in the evaluation env ({}: none)
     params: dict[str, Any]
     n_envs: int
     timesteps: int
@@ -149,6 +157,11 @@ class Plan:
     def env_id(self) -> str:
         """The env id the algorithm trains in."""
         return self.algorithm.env_id
+
+    @property
+    def eval_env_kwargs(self) -> dict[str, Any]:
+        """The evaluation env's kwargs: the training env's, updated by ``eval_overrides``."""
+        return {**self.env_kwargs, **self.eval_overrides}
 
 
 def _newest_checkpoint(run_dir: Path) -> Path | None:
@@ -189,6 +202,7 @@ def plan(config: RunConfig) -> Plan:
     algorithm = ALGORITHMS[config.algo]
     given = {
         "env_kwargs": config.env_kwargs,
+        "eval_env_kwargs": config.eval_env_kwargs or None,
         "n_envs": config.n_envs,
         "hyperparams_file": None if config.hyperparams is None else str(Path(config.hyperparams).resolve()),
         "params": config.params,
@@ -198,11 +212,12 @@ def plan(config: RunConfig) -> Plan:
     if config.resume:
         card, checkpoint, segment = _resumed_settings(config)
         for key in RESUME_SETTINGS:
+            recorded = card["settings"].get(key)  # cards before eval_env_kwargs existed lack that key
             if given[key] is None:
-                given[key] = card["settings"][key]
-            elif given[key] != card["settings"][key]:
+                given[key] = recorded
+            elif given[key] != recorded:
                 raise ConfigError(
-                    f"--resume: {key} = {given[key]!r} differs from the run's card ({card['settings'][key]!r}); "
+                    f"--resume: {key} = {given[key]!r} differs from the run's card ({recorded!r}); "
                     "leave it out to keep the run's value"
                 )
     elif (config.run_dir / CARD).exists():
@@ -232,6 +247,7 @@ def plan(config: RunConfig) -> Plan:
         hyperparams=hp,
         hyperparams_file=hyperparams_file,
         env_kwargs=env_kwargs,
+        eval_overrides=dict(given["eval_env_kwargs"] or {}),
         params=params,
         n_envs=n_envs,
         timesteps=timesteps,
@@ -241,9 +257,16 @@ def plan(config: RunConfig) -> Plan:
     )
 
 
-def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
-    """Build (and close) the env once, so that bad env kwargs fail before training; ConfigError names them."""
-    env = make_env(env_id, **env_kwargs)
+def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any], flag: str = "--env-kwargs") -> None:
+    """Build (and close) the env once, so that bad env kwargs fail before training.
+
+    Raises:
+        ConfigError: prefixed by ``flag`` (the option the kwargs came from), naming the argument.
+    """
+    try:
+        env = _make_env(env_id, env_kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{flag}: {exc}") from None
     env.close()
 
 
@@ -253,6 +276,13 @@ def make_env(env_id: str, **env_kwargs):
     ``max_episode_steps`` among the kwargs sets the time limit. An argument the env does not
     take raises ``ConfigError`` naming it.
     """
+    try:
+        return _make_env(env_id, env_kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"--env-kwargs: {exc}") from None
+
+
+def _make_env(env_id: str, env_kwargs: dict[str, Any]):
     import gymnasium as gym
 
     import viscobal_env  # noqa: F401  (registers the ids)
@@ -260,7 +290,7 @@ def make_env(env_id: str, **env_kwargs):
     try:
         return gym.make(env_id, **env_kwargs)
     except TypeError as exc:
-        raise ConfigError(f"--env-kwargs: {env_id} does not take these arguments: {exc}") from None
+        raise ConfigError(f"{env_id} does not take these arguments: {exc}") from None
 
 
 def vec_env_kind(plan: Plan) -> str:
@@ -379,6 +409,7 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
         },
         "settings": {
             "env_kwargs": plan.env_kwargs,
+            "eval_env_kwargs": plan.eval_overrides or None,
             "n_envs": plan.n_envs,
             "hyperparams_file": None if plan.hyperparams_file is None else str(plan.hyperparams_file),
             "params": plan.params,
@@ -388,7 +419,12 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
         "wall_time_s": round(sum(s["wall_time_s"] for s in segments), 3),
         "status": status,
         "segments": segments,
-        "eval": {"freq": plan.config.eval_freq, "episodes": plan.config.eval_episodes, "log": EVAL_LOG},
+        "eval": {
+            "freq": plan.config.eval_freq,
+            "episodes": plan.config.eval_episodes,
+            "log": EVAL_LOG,
+            "env_kwargs": plan.eval_env_kwargs,
+        },
         "vec_env": vec_env_kind(plan),
         "torch_threads": plan.config.torch_threads,
         "tensorboard": tensorboard_available(),
@@ -473,9 +509,9 @@ def train_run(plan: Plan) -> dict[str, Any]:
         plan.config.checkpoint_freq, run_dir / CHECKPOINTS, on_save=functools.partial(record, "running")
     )
     evaluation = CostEvalCallback(
-        functools.partial(make_env, plan.env_id, **plan.env_kwargs),
+        functools.partial(make_env, plan.env_id, **plan.eval_env_kwargs),
         plan.env_id,
-        plan.env_kwargs,
+        plan.eval_env_kwargs,
         plan.config.eval_freq,
         plan.config.eval_episodes,
         run_dir / EVAL_LOG,

@@ -92,6 +92,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "max_episode_steps=2000) or one JSON object; replaces the file's env_kwargs (rl-zoo3's rule)",
     )
     parser.add_argument(
+        "--eval-env-kwargs",
+        nargs="+",
+        action="extend",
+        metavar="KEY=VALUE",
+        help="evaluate in the training env with these keys replaced, same syntax (e.g. "
+        "gate_predictor='\"tsid-adm-hard\"': train under one gate, get the learning curve under the one deployed)",
+    )
+    parser.add_argument(
         "--params",
         nargs="+",
         action="extend",
@@ -168,6 +176,8 @@ def train_argv(plan, *, resume: bool = False) -> list[str]:
     argv += ["--n-envs", str(plan.n_envs)]
     if plan.env_kwargs or plan.hyperparams.env_kwargs:  # {} must be spelled out when it replaces the file's
         argv += ["--env-kwargs", json.dumps(plan.env_kwargs)]
+    if plan.eval_overrides:
+        argv += ["--eval-env-kwargs", json.dumps(plan.eval_overrides)]
     if plan.hyperparams_file is not None:
         argv += ["--hyperparams", str(plan.hyperparams_file)]
     if plan.params:
@@ -197,14 +207,16 @@ def _plans(args: argparse.Namespace) -> list:
     out = Path(args.out)
     check_writable_dir("--out", out)
     env_kwargs = None if args.env_kwargs is None else parse_kwargs("--env-kwargs", args.env_kwargs)
+    eval_env_kwargs = None if args.eval_env_kwargs is None else parse_kwargs("--eval-env-kwargs", args.eval_env_kwargs)
     params = None if args.params is None else parse_kwargs("--params", args.params)
     progress_bar = _progress_bar(args)
     plans = []
     for seed in args.seeds:
         config = RunConfig(
             algo=args.algo, seed=seed, out=out, timesteps=args.timesteps, env_kwargs=env_kwargs,
-            n_envs=args.n_envs, hyperparams=args.hyperparams, params=params, eval_freq=args.eval_freq,
-            eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq, vec_env=args.vec_env,
+            eval_env_kwargs=eval_env_kwargs, n_envs=args.n_envs, hyperparams=args.hyperparams, params=params,
+            eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
+            vec_env=args.vec_env,
             torch_threads=args.torch_threads, progress_bar=progress_bar, resume=args.resume,
         )  # fmt: skip
         p = plan(config)
@@ -212,9 +224,10 @@ def _plans(args: argparse.Namespace) -> list:
         plans.append(p)
     checked = []
     for p in plans:
-        if (p.env_id, p.env_kwargs) not in checked:
-            check_env_kwargs(p.env_id, p.env_kwargs)
-            checked.append((p.env_id, p.env_kwargs))
+        for flag, kwargs in (("--env-kwargs", p.env_kwargs), ("--eval-env-kwargs", p.eval_env_kwargs)):
+            if (p.env_id, kwargs) not in checked:
+                check_env_kwargs(p.env_id, kwargs, flag)
+                checked.append((p.env_id, kwargs))
     return plans
 
 
