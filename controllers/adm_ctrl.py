@@ -27,7 +27,7 @@ from controllers.common import POSTURE_KP, QP_REGULARIZATION, equilibrium_torque
 from controllers.estimation import KinematicEstimator
 from controllers.force_distribution import ForceDistribution
 from controllers.lqr_tuning import AdmCtrlGains
-from controllers.qp import EqualityQP, run_stages_in_python
+from controllers.qp import EqualityQP, run_control_step
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
@@ -121,10 +121,7 @@ class AdmCtrl:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        if self._python_qp is None:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:
-            run_stages_in_python(self._step, self._python_qp, est, meas)
+        run_control_step(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:

@@ -64,7 +64,7 @@ import scipy.sparse as sp
 
 from controllers import active_set as qk
 from controllers.errors import QPInfeasible, SolverError
-from controllers.kernels import STAGE_FINISH, STAGE_LOAD, working_set_solve
+from controllers.kernels import STAGE_ALL, STAGE_FINISH, STAGE_LOAD, working_set_solve
 from viscobal_env.errors import DimensionError
 from viscobal_env.validation import check_nonnegative, check_positive
 
@@ -714,13 +714,17 @@ def _check_count(name: str, value: int, minimum: int) -> None:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
-def run_stages_in_python(step, python_qp: InequalityQP, *args) -> None:
-    """One control step of a controller's kernel ``step(stage, *args)`` on the "osqp" backend.
+def run_control_step(step, python_qp: InequalityQP | None, *args) -> None:
+    """One control step of a controller's kernel ``step(stage, *args)``.
 
-    The kernel stops once it has loaded its inequality QP (``STAGE_LOAD``), ``python_qp`` solves
-    it in Python, and a second call finishes from its solution (``STAGE_FINISH``). With the
-    compiled backend a controller calls ``step(STAGE_ALL, *args)`` itself: one call, no helper.
+    With the compiled QP backend (``python_qp`` None) the kernel does everything in one call
+    (``STAGE_ALL``). On the "osqp" backend it stops once it has loaded its inequality QP
+    (``STAGE_LOAD``), ``python_qp`` solves it in Python, and a second call finishes from its
+    solution (``STAGE_FINISH``).
     """
+    if python_qp is None:
+        step(STAGE_ALL, *args)
+        return
     step(STAGE_LOAD, *args)
     python_qp.solve_in_place()
     step(STAGE_FINISH, *args)

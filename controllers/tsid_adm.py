@@ -36,7 +36,7 @@ from controllers.common import POSTURE_KD, POSTURE_KP, QP_REGULARIZATION
 from controllers.estimation import KinematicEstimator
 from controllers.force_distribution import ForceDistribution
 from controllers.lqr_tuning import TsidAdmGains
-from controllers.qp import EqualityQP, run_stages_in_python
+from controllers.qp import EqualityQP, run_control_step
 from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
@@ -137,10 +137,7 @@ class TsidAdm:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        if self._python_qp is None:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:
-            run_stages_in_python(self._step, self._python_qp, est, meas)
+        run_control_step(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:

@@ -47,7 +47,7 @@ from controllers.common import F_MIN, MU, POSTURE_KD, POSTURE_KP, QP_REGULARIZAT
 from controllers.estimation import KinematicEstimator
 from controllers.kernels import viability_bounds
 from controllers.lqr_tuning import TsidFlexKGains
-from controllers.qp import InequalityQP, cone_row_groups, friction_cone_rows, run_stages_in_python
+from controllers.qp import InequalityQP, cone_row_groups, friction_cone_rows, run_control_step
 from viscobal_env.model import BipedModel
 from viscobal_env.robot import REFERENCE_BASE_HEIGHT
 from viscobal_env.sensors import Measurement
@@ -201,10 +201,7 @@ class TsidFlexK:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas, self._force_acc)  # u = f''_d of the previous step
-        if self._python_qp is None:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:
-            run_stages_in_python(self._step, self._python_qp, est, meas)
+        run_control_step(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:

@@ -27,7 +27,7 @@ from controllers import kernels as ck
 from controllers.common import F_MIN, MU, POSTURE_KD, POSTURE_KP, QP_REGULARIZATION
 from controllers.estimation import KinematicEstimator
 from controllers.lqr_tuning import TsidRigidGains
-from controllers.qp import EqualityQP, InequalityQP, cone_row_groups, friction_cone_rows, run_stages_in_python
+from controllers.qp import EqualityQP, InequalityQP, cone_row_groups, friction_cone_rows, run_control_step
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
@@ -116,10 +116,7 @@ class TsidRigid:
     def compute(self, meas: Measurement) -> np.ndarray:
         """Joint torques (rhip, rknee, lhip, lknee) for this control step."""
         est = self.estimator.update(meas)
-        if self._python_qp is None:
-            self._step(ck.STAGE_ALL, est, meas)
-        else:
-            run_stages_in_python(self._step, self._python_qp, est, meas)
+        run_control_step(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
     def _step(self, stage: int, est, meas: Measurement) -> None:
