@@ -187,6 +187,21 @@ def test_the_shipped_predictor_leaves_a_recovery_of_its_data_to_the_base():
     assert info["gate_decision"]["fall_predicted"] is False and info["residual_gate_max"] == 0.0
 
 
+def test_the_sensitivity_document_counts_the_predictor_decisions_of_its_episodes():
+    """docs/residual.md section 5: a flagged fall and a recovery of the predictor's data, counted as such."""
+    from train.residual_sensitivity import _predictor_lines, gate_signals
+
+    training = FallPredictor.load("tsid-adm-hard").training
+    seeds = [training["flagged_fall_seeds"][0], training["recovery_seeds"][0]]
+    gates = gate_signals(training["env_kwargs"], "tsid-adm-hard", seeds)
+    fall, recovery = gates["episodes"]
+    assert fall["fell"] and fall["decision"]["fall_predicted"]
+    assert not recovery["fell"] and not recovery["decision"]["fall_predicted"]
+    assert 0.0 < fall["decision"]["time"] < fall["duration_s"]
+    lines = _predictor_lines(gates)
+    assert "| base fell | 1 | 1 | 0 |" in lines and "| base recovered | 1 | 0 | 1 |" in lines
+
+
 def test_episode_records_carry_the_decision_and_the_comparison_counts_it(tmp_path):
     from agents.residual import VisoElasticBalanceResidualEnv
     from train.callbacks import run_episodes

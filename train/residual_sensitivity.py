@@ -2,7 +2,7 @@
 
     python -m train.residual_sensitivity docs/residual.md
 
-runs four experiments on ``VisoElasticBalanceResidual-v0`` (TSID-Adm with the residual env's
+runs five experiments on ``VisoElasticBalanceResidual-v0`` (TSID-Adm with the residual env's
 ground-scheduled gain sets) and writes their tables as Markdown:
 
 1. **Constant offsets**: a residual held at +-m of one joint's torque limit for a whole 6 s
@@ -21,6 +21,11 @@ ground-scheduled gain sets) and writes their tables as Markdown:
    |c_hat'_y| -- its largest value over the episodes the base stands (a gate that never opens
    in them must open above it) and the share of the falls in which it passes that value before
    the fall, at least 0.3 and 0.5 s before.
+5. **The predicted-fall gate on the same episodes**: the residual env's ``gate_predictor``
+   (``PREDICTOR``, fitted by ``train.fall_predictor`` on other reset seeds) decides once, when the
+   CoM error passes e_on; here the env runs with that gate and a zero residual (the base bit for
+   bit) and its ``info["gate_decision"]`` is read: the falls it opens the gate for, how long
+   before the fall, and the recoveries it would open it in (false alarms).
 
 Deterministic (fixed reset seeds); ~5 min on one core.
 """
@@ -45,8 +50,10 @@ N_DISTRIBUTION_EPISODES = 60
 DISTRIBUTION_SEEDS = 500  # first reset seed of experiment 3
 N_HARD_EPISODES = 100  # experiment 4, reset seeds HARD_SEEDS ...
 HARD_SEEDS = 700
+HARD_SEED_RANGE = range(HARD_SEEDS, HARD_SEEDS + N_HARD_EPISODES)
 GATED_CARD = Path(__file__).parents[1] / "agents" / "trained" / "residual-ppo-gated" / "seed-0" / "card.json"
 LIP_OMEGA = (9.81 / 0.55) ** 0.5  # [1/s] the linear inverted pendulum's frequency at the CoM height
+PREDICTOR = "tsid-adm-hard"  # experiment 5's predictor, a shipped one
 SIGNALS = ("CoM error [mm]", "lateral capture-point error [mm]", "lateral CoM speed [mm/s]")
 
 
@@ -127,30 +134,73 @@ def base_com_errors(env_kwargs: dict) -> list[dict]:
     return rows
 
 
-def gate_signals(env_kwargs: dict) -> dict:
-    """Experiment 4: the base alone on ``env_kwargs``'s distribution (its gate removed).
+def gate_signals(env_kwargs: dict, predictor: str = PREDICTOR, seeds=HARD_SEED_RANGE) -> dict:
+    """Experiments 4 and 5: the base alone on ``env_kwargs``'s distribution, with the predicted-fall gate.
 
-    Returns the policy period [s], the gate's e_on [m] of ``env_kwargs`` and per episode its
-    fall and the three signals (``SIGNALS``, in m and m/s) at the end of every policy period.
+    The env is ``env_kwargs``'s with ``gate_predictor=predictor``, stepped with a zero residual, so
+    that each episode is the base's whatever the gate does. Returns the policy period [s], the
+    gate's e_on [m] and per episode its fall, its length [s], the three signals (``SIGNALS``, in m
+    and m/s) at the end of every policy period and the predictor's decision (None if the CoM error
+    never passed e_on before the last step).
     """
     from agents.residual import VisoElasticBalanceResidualEnv
 
-    env = VisoElasticBalanceResidualEnv(**{k: v for k, v in env_kwargs.items() if k != "gate_com_error"})
+    env = VisoElasticBalanceResidualEnv(**{**env_kwargs, "gate_predictor": predictor})
     zero = np.zeros(4, dtype=np.float32)
+    period_s = env.policy_period * env.control_period
     rows = []
-    for seed in range(HARD_SEEDS, HARD_SEEDS + N_HARD_EPISODES):
+    for seed in seeds:
         env.reset(seed=seed)
         base = env.inner.base  # the episode's base controller (the reset builds it for the ground)
         signals = []
         terminated = truncated = False
         while not (terminated or truncated):
-            _, _, terminated, truncated, _ = env.step(zero)
+            _, _, terminated, truncated, info = env.step(zero)
             offset = base.com_offset()
             speed_y = float(base.com_velocity()[0])
             signals.append((math.hypot(offset[0], offset[1]), abs(offset[0] + speed_y / LIP_OMEGA), abs(speed_y)))
-        rows.append({"seed": seed, "fell": bool(terminated), "signals": np.array(signals)})
-    period_s = env.policy_period * env.control_period
-    return {"period_s": period_s, "gate_on_m": env_kwargs["gate_com_error"][0], "episodes": rows}
+        rows.append({"seed": seed, "fell": bool(terminated), "duration_s": len(signals) * period_s,
+                     "signals": np.array(signals), "decision": info["gate_decision"]})  # fmt: skip
+    e_on = env_kwargs["gate_com_error"][0]
+    return {"period_s": period_s, "gate_on_m": e_on, "predictor": predictor, "episodes": rows}
+
+
+def _predictor_lines(gates: dict) -> list[str]:
+    """Section 5 of the document (``gate_signals``'s decisions)."""
+    from agents.fall_predictor import FallPredictor
+
+    rows = gates["episodes"]
+    decided = [r for r in rows if r["decision"] is not None]
+    flagged = [r for r in decided if r["decision"]["fall_predicted"]]
+    falls, recoveries = [r for r in decided if r["fell"]], [r for r in decided if not r["fell"]]
+    leads = sorted(r["duration_s"] - r["decision"]["time"] for r in flagged if r["fell"])
+    e_on_mm, period_ms = 1e3 * gates["gate_on_m"], 1e3 * gates["period_s"]
+    model = FallPredictor.load(gates["predictor"])
+    history_ms = (model.frames - 1) * model.frame_stride * period_ms
+    lines = [
+        "",
+        "## 5. The predicted-fall gate on the same episodes",
+        "",
+        f'The residual env\'s `gate_predictor="{gates["predictor"]}"` (`agents/predictors/`, fitted by',
+        "`train.fall_predictor` on other episodes of this distribution) decides once, at the end of the",
+        f"first {period_ms:.0f} ms step whose CoM error ends above {e_on_mm:.0f} mm, from {history_ms:.0f} ms of",
+        "observations and of the base's CoM estimate; the gate then opens (fall predicted) or stays shut",
+        f"for the episode. On the {len(rows)} episodes above it decided in {len(decided)}: {len(falls)} the base",
+        f"then fell in, {len(recoveries)} it recovered from.",
+        "",
+        "| | decisions | gate opened (fall predicted) | gate kept shut |",
+        "|---|---|---|---|",
+        f"| base fell | {len(falls)} | {sum(r in flagged for r in falls)} | {sum(r not in flagged for r in falls)} |",
+        f"| base recovered | {len(recoveries)} | {sum(r in flagged for r in recoveries)} | "
+        f"{sum(r not in flagged for r in recoveries)} |",
+        "",
+    ]
+    if leads:
+        lines.append(
+            f"Where it opened and the base fell, the fall came {np.median(leads):.2f} s after the decision "
+            f"(median; {leads[0]:.2f}-{leads[-1]:.2f} s). The CoM-error gate alone opens in all of them."
+        )
+    return lines
 
 
 def _gate_lines(gates: dict) -> list[str]:
@@ -162,7 +212,7 @@ def _gate_lines(gates: dict) -> list[str]:
         "",
         "## 4. Can a gate tell TSID-Adm's recoveries from its falls?",
         "",
-        f"{len(rows)} episodes (reset seeds {HARD_SEEDS}-{HARD_SEEDS + len(rows) - 1}) of the hard conditions of",
+        f"{len(rows)} episodes (reset seeds {rows[0]['seed']}-{rows[-1]['seed']}) of the hard conditions of",
         "`agents/trained/residual-ppo-gated` (its card's distribution), the base alone, every 10 ms:",
         f"it stood in {len(stood)} and fell in {len(fell)}. A gate that never opens where the base",
         "stands must open above the signal's largest value there; the falls in which the signal",
@@ -194,7 +244,7 @@ def _gate_lines(gates: dict) -> list[str]:
 
 
 def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict], gates: dict) -> str:
-    """The four tables (module docstring) as a Markdown document."""
+    """The five sections (module docstring) as a Markdown document."""
     lines = [
         "# How much residual TSID-Adm tolerates",
         "",
@@ -268,6 +318,7 @@ def markdown(offsets: list[dict], randoms: list[dict], errors: list[dict], gates
             f"{'yes' if r['push'] else 'no'} | {r['duration_s']:.2f} | " + " | ".join(e) + " |"
         )
     lines += _gate_lines(gates)
+    lines += _predictor_lines(gates)
     return "\n".join(lines) + "\n"
 
 
