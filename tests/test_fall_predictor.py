@@ -232,3 +232,14 @@ def test_check_counts_what_a_predictor_flags_on_fresh_decisions(tmp_path):
     rows = [{"seed": k, "fell": k != 2, "features": np.zeros(10 * FRAME_SIZE)} for k in range(4)]
     assert check(predictor, rows) == {"decisions": 4, "falls": 3, "recoveries": 1, "falls_flagged": 3,
                                       "recoveries_flagged": 1, "recovery_seeds_flagged": [2]}  # fmt: skip
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--jobs", "0"), ("--episodes", "-5"), ("--episodes", "two")])
+def test_the_fit_command_rejects_bad_counts_before_running(tmp_path, capsys, flag, value):
+    from train.fall_predictor import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([str(tmp_path / "p.json"), flag, value])
+    assert exc.value.code == 2
+    assert f"argument {flag}: must be an integer >= 1, got '{value}'" in capsys.readouterr().err
+    assert not (tmp_path / "p.json").exists()
