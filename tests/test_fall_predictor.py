@@ -141,6 +141,16 @@ def test_a_predicted_fall_opens_the_gate_from_the_next_policy_step(tmp_path):
     assert info["residual_gate_max"] == 1.0 and not np.array_equal(obs_b, obs_g)
 
 
+def test_an_open_gate_with_a_zero_residual_is_the_base_bit_for_bit(tmp_path):
+    """What docs/residual.md section 5 relies on: the gated env stepped with zero is the base alone."""
+    base, gated, _ = _base_and_gated(tmp_path, fall=True)
+    for _ in range(100):
+        obs_b, reward_b, *_ = base.step(ZERO)
+        obs_g, reward_g, _, _, info = gated.step(ZERO)
+        assert np.array_equal(obs_b, obs_g) and reward_b == reward_g
+    assert info["residual_gate_max"] == 1.0  # the gate did open
+
+
 def test_the_wrapper_decides_on_the_features_the_predictor_was_fitted_on():
     """train.fall_predictor.decisions and the gated env compute the same logit at the same moment."""
     from agents.residual import VisoElasticBalanceResidualEnv
