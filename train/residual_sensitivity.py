@@ -171,9 +171,10 @@ def _predictor_lines(gates: dict) -> list[str]:
 
     rows = gates["episodes"]
     decided = [r for r in rows if r["decision"] is not None]
-    flagged = [r for r in decided if r["decision"]["fall_predicted"]]
     falls, recoveries = [r for r in decided if r["fell"]], [r for r in decided if not r["fell"]]
-    leads = sorted(r["duration_s"] - r["decision"]["time"] for r in flagged if r["fell"])
+    opened_falls = sum(r["decision"]["fall_predicted"] for r in falls)
+    opened_recoveries = sum(r["decision"]["fall_predicted"] for r in recoveries)
+    leads = sorted(r["duration_s"] - r["decision"]["time"] for r in falls if r["decision"]["fall_predicted"])
     e_on_mm, period_ms = 1e3 * gates["gate_on_m"], 1e3 * gates["period_s"]
     model = FallPredictor.load(gates["predictor"])
     history_ms = (model.frames - 1) * model.frame_stride * period_ms
@@ -190,9 +191,8 @@ def _predictor_lines(gates: dict) -> list[str]:
         "",
         "| | decisions | gate opened (fall predicted) | gate kept shut |",
         "|---|---|---|---|",
-        f"| base fell | {len(falls)} | {sum(r in flagged for r in falls)} | {sum(r not in flagged for r in falls)} |",
-        f"| base recovered | {len(recoveries)} | {sum(r in flagged for r in recoveries)} | "
-        f"{sum(r not in flagged for r in recoveries)} |",
+        f"| base fell | {len(falls)} | {opened_falls} | {len(falls) - opened_falls} |",
+        f"| base recovered | {len(recoveries)} | {opened_recoveries} | {len(recoveries) - opened_recoveries} |",
         "",
     ]
     if leads:

@@ -264,7 +264,7 @@ def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any], flag: str = "--env
         ConfigError: prefixed by ``flag`` (the option the kwargs came from), naming the argument.
     """
     try:
-        env = _make_env(env_id, env_kwargs)
+        env = make_env(env_id, **env_kwargs)
     except ConfigError as exc:
         raise ConfigError(f"{flag}: {exc}") from None
     env.close()
@@ -276,13 +276,6 @@ def make_env(env_id: str, **env_kwargs):
     ``max_episode_steps`` among the kwargs sets the time limit. An argument the env does not
     take raises ``ConfigError`` naming it.
     """
-    try:
-        return _make_env(env_id, env_kwargs)
-    except ConfigError as exc:
-        raise ConfigError(f"--env-kwargs: {exc}") from None
-
-
-def _make_env(env_id: str, env_kwargs: dict[str, Any]):
     import gymnasium as gym
 
     import viscobal_env  # noqa: F401  (registers the ids)
