@@ -1,5 +1,6 @@
 """``viscobal train``, the run directory, ``agents.loader`` and rl-zoo3 compatibility (tiny budgets)."""
 
+import copy
 import csv
 import json
 import re
@@ -12,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.logger import configure as configure_logger
 
 import viscobal_env
 from viscobal.cli import build_parser, main
@@ -232,6 +234,41 @@ def test_residual_warm_start_zeroes_the_mean_action_and_trains_the_critic_alone_
     assert all(p.requires_grad for p in model.policy.parameters())
 
 
+def test_residual_warm_start_actor_warmup_is_the_actor_learning_rate_times_the_ramp():
+    """One optimizer step at ramp s = 1/4 equals torch's Adam with the actor's lr times 1/4."""
+    model = _pendulum_ppo()
+    warm_start = ResidualWarmStart(critic_only_steps=1000, actor_warmup_steps=4000, zero_action_head=False)
+    model.set_logger(configure_logger(None, []))
+    warm_start.init_callback(model)
+    warm_start.on_training_start(locals(), globals())
+    model.num_timesteps = 2000  # s = (2000 - 1000) / 4000
+    warm_start.on_rollout_end()
+    assert warm_start.actor_step_scale() == 0.25
+    policy = model.policy
+    twin = copy.deepcopy(policy)
+    actor_ids = {id(p) for p in warm_start._actor}
+    pairs = list(zip(policy.parameters(), twin.parameters(), strict=True))
+    lr = policy.optimizer.param_groups[0]["lr"]
+    reference = torch.optim.Adam(
+        [{"params": [t for p, t in pairs if id(p) in actor_ids], "lr": lr / 4},
+         {"params": [t for p, t in pairs if id(p) not in actor_ids], "lr": lr}],
+        eps=policy.optimizer.defaults["eps"],
+    )  # fmt: skip
+    observations = torch.as_tensor(np.random.default_rng(0).normal(size=(32, 3)), dtype=torch.float32)
+    actions = torch.as_tensor(np.random.default_rng(1).normal(size=(32, 1)), dtype=torch.float32)
+    before = [p.detach().clone() for p, _ in pairs]
+    for net, optimizer in ((policy, policy.optimizer), (twin, reference)):
+        optimizer.zero_grad()
+        values, log_prob, _ = net.evaluate_actions(observations, actions)
+        (values.square().mean() - log_prob.mean()).backward()
+        optimizer.step()
+    for (p, t), b in zip(pairs, before, strict=True):
+        assert not torch.equal(p, b)  # every tensor moved (actor by a quarter of Adam's step)
+        torch.testing.assert_close(p.detach(), t.detach(), rtol=0, atol=1e-7)
+    warm_start.on_training_end()
+    assert not policy.optimizer._optimizer_step_pre_hooks and not policy.optimizer._optimizer_step_post_hooks
+
+
 def test_callback_key_builds_fresh_callbacks_and_names_bad_ones():
     given = {"callback": [{"train.callbacks.ResidualWarmStart": {"critic_only_steps": 1e5}}]}
     hp = load_hyperparams(ALGORITHMS["residual-ppo"], overrides=given)
@@ -242,6 +279,11 @@ def test_callback_key_builds_fresh_callbacks_and_names_bad_ones():
         ("train.callbacks.EVAL_SEED_BASE", "is not a stable_baselines3 BaseCallback class"),
         ({"train.callbacks.ResidualWarmStart": {"steps": 1}}, "callback ResidualWarmStart does not take {'steps': 1}"),
         ({"train.callbacks.ResidualWarmStart": {"critic_only_steps": -1}}, "critic_only_steps must be an integer >= 0"),
+        (
+            {"train.callbacks.ResidualWarmStart": {"actor_warmup_steps": 0.5}},
+            "actor_warmup_steps must be an integer >= 0",
+        ),
+        ({"train.callbacks.ResidualWarmStart": {"actor_warmup_steps": float("inf")}}, "got inf"),
         ("train.callbacks.NoSuchCallback", "callback 'train.callbacks.NoSuchCallback' cannot be imported"),
     ):
         with pytest.raises(ConfigError, match=re.escape(message)):

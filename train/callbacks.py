@@ -222,6 +222,18 @@ class ResidualWarmStart(BaseCallback):
     it; in that trial it never bound), but these episodes are chaotic enough that it shows in their returns
     (``train.residual_vs_base``: the base's rounding twins).
 
+    Optionally, the actor's steps then ramp up: with ``actor_warmup_steps`` W > 0, each optimizer
+    step of an update whose rollout ends at total step count t moves the actor's parameters by
+    s(t) = clip((t - critic_only_steps) / W, 0, 1) times the step the optimizer computed,
+
+        theta <- theta_before + s(t) (theta_optimizer - theta_before),
+
+    while the critic takes its full step. Adam's moment estimates do not depend on the learning
+    rate, so for Adam (PPO's optimizer) this is exactly the actor's learning rate times s(t).
+    The point is the actor's first updates after the critic-only phase: Adam starts their
+    moments from zero, and its first steps have the full learning rate's size in every
+    coordinate whatever the gradient's.
+
     Args:
         critic_only_steps: total environment steps from the start of training during which the
             actor (``mlp_extractor.policy_net``, ``action_net``, ``log_std``) gets no gradient:
@@ -230,29 +242,31 @@ class ResidualWarmStart(BaseCallback):
         zero_action_head: set the action head's weights and bias to 0 when a run starts from
             step 0 (a resumed run keeps its weights), so that the mean action is exactly 0: a
             residual env then runs its base controller bit for bit under deterministic actions.
+        actor_warmup_steps: W above, environment steps after the critic-only phase over which
+            the actor's step scale rises linearly from 0 to 1; >= 0 (0: no ramp, the default).
 
-    Logs ``train/actor_frozen`` (1 during the critic-only phase, else 0) at each update.
+    Logs ``train/actor_frozen`` (1 during the critic-only phase, else 0) and
+    ``train/actor_step_scale`` (s above; 0 while frozen) at each update.
     Requires an actor-critic policy whose actor and critic share no trainable parameter (SB3's
     ``MlpPolicy``: ``net_arch`` with separate ``pi`` and ``vf``, a parameter-free features
     extractor); anything else raises ``ConfigError`` when training starts.
     """
 
-    def __init__(self, critic_only_steps: int = 100_000, zero_action_head: bool = True, verbose: int = 0) -> None:
+    def __init__(
+        self,
+        critic_only_steps: int = 100_000,
+        zero_action_head: bool = True,
+        actor_warmup_steps: int = 0,
+        verbose: int = 0,
+    ) -> None:
         super().__init__(verbose)
-        if (
-            isinstance(critic_only_steps, bool)
-            or not isinstance(critic_only_steps, (int, float))
-            or not critic_only_steps >= 0
-            or critic_only_steps != int(critic_only_steps)
-        ):  # YAML's 1e5 is a float: whole numbers are accepted
-            raise ConfigError(
-                f"ResidualWarmStart critic_only_steps must be an integer >= 0 (environment steps), "
-                f"got {critic_only_steps!r}"
-            )
         if not isinstance(zero_action_head, bool):
             raise ConfigError(f"ResidualWarmStart zero_action_head must be true or false, got {zero_action_head!r}")
-        self.critic_only_steps = int(critic_only_steps)
+        self.critic_only_steps = _step_count("critic_only_steps", critic_only_steps)
+        self.actor_warmup_steps = _step_count("actor_warmup_steps", actor_warmup_steps)
         self.zero_action_head = zero_action_head
+        self._hooks: list = []
+        self._before: list[torch.Tensor] = []
 
     def _actor_parameters(self) -> list:
         policy = self.model.policy
@@ -278,13 +292,39 @@ class ResidualWarmStart(BaseCallback):
             with torch.no_grad():
                 for tensor in self.model.policy.action_net.parameters():
                     tensor.zero_()
+        if self.actor_warmup_steps > 0:
+            optimizer = self.model.policy.optimizer
+            self._hooks = [
+                optimizer.register_step_pre_hook(self._remember_actor),
+                optimizer.register_step_post_hook(self._scale_actor_step),
+            ]
         self._set_frozen()
+
+    def actor_step_scale(self) -> float:
+        """s(t) of the class docstring at the model's current step count (0 while the actor is frozen)."""
+        past = self.model.num_timesteps - self.critic_only_steps
+        if past <= 0:
+            return 0.0
+        return 1.0 if self.actor_warmup_steps == 0 else min(1.0, past / self.actor_warmup_steps)
+
+    def _remember_actor(self, optimizer, args, kwargs) -> None:
+        scale = self.actor_step_scale()
+        self._before = [p.detach().clone() for p in self._actor] if 0.0 < scale < 1.0 else []
+
+    def _scale_actor_step(self, optimizer, args, kwargs) -> None:
+        if self._before:
+            weight_of_before = 1.0 - self.actor_step_scale()  # theta + (1 - s)(theta_before - theta)
+            with torch.no_grad():
+                for tensor, before in zip(self._actor, self._before, strict=True):
+                    tensor.lerp_(before, weight_of_before)
+            self._before = []
 
     def _set_frozen(self) -> None:
         frozen = self.model.num_timesteps <= self.critic_only_steps  # the rollout just collected lies within
         for tensor in self._actor:
             tensor.requires_grad_(not frozen)
         self.logger.record("train/actor_frozen", int(frozen))
+        self.logger.record("train/actor_step_scale", self.actor_step_scale())
 
     def _on_step(self) -> bool:
         return True
@@ -295,6 +335,17 @@ class ResidualWarmStart(BaseCallback):
     def _on_training_end(self) -> None:
         for tensor in self._actor:
             tensor.requires_grad_(True)
+        for hook in self._hooks:
+            hook.remove()
+        self._hooks = []
+
+
+def _step_count(name: str, value: Any) -> int:
+    """``value`` as an integer >= 0 of environment steps (YAML's 1e5 is a float: whole numbers pass)."""
+    whole = isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < math.inf
+    if not whole or value != int(value):
+        raise ConfigError(f"ResidualWarmStart {name} must be an integer >= 0 (environment steps), got {value!r}")
+    return int(value)
 
 
 class RunCheckpointCallback(CheckpointCallback):
