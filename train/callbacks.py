@@ -153,19 +153,16 @@ class CostEvalCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self._t0 = time.perf_counter()
         self.env = self.make_env()
-        self._next = _next_multiple(self.model.num_timesteps, self.eval_freq)
-        self._due = False
+        self._schedule = DueEvery(self.eval_freq, self.model.num_timesteps)
         if self.model.num_timesteps == 0:
             self.evaluate()
 
     def _on_step(self) -> bool:
-        if self._next is not None and self.num_timesteps >= self._next:
-            self._next = _next_multiple(self.num_timesteps, self.eval_freq)
-            self._due = True
+        self._schedule.count(self.num_timesteps)
         return True
 
     def _on_rollout_start(self) -> None:
-        if self._due:
+        if self._schedule.due:
             self.evaluate()
 
     def _on_training_end(self) -> None:
@@ -194,7 +191,7 @@ class CostEvalCallback(BaseCallback):
         self.logger.record("time/wall_time_s", row["wall_time_s"])
         self.logger.dump(timesteps)
         self.last_eval_timesteps = timesteps
-        self._due = False
+        self._schedule.due = False
         if self.verbose:
             state, snap = row["mean_state_cost_m"], row["mean_snap_cost_m_s4"]
             print(
@@ -367,24 +364,21 @@ class RunCheckpointCallback(CheckpointCallback):
 
     def _init_callback(self) -> None:
         super()._init_callback()
-        self._next = _next_multiple(self.model.num_timesteps, self.every)
-        self._due = False
+        self._schedule = DueEvery(self.every, self.model.num_timesteps)
 
     def _on_step(self) -> bool:
-        if self._next is not None and self.num_timesteps >= self._next:
-            self._next = _next_multiple(self.num_timesteps, self.every)
-            self._due = True
+        self._schedule.count(self.num_timesteps)
         return True
 
     def _on_rollout_start(self) -> None:
-        if self._due:
+        if self._schedule.due:
             self.save()
 
     def save(self) -> None:
         """Write a checkpoint at the model's current timestep count."""
         self.num_timesteps = self.model.num_timesteps
         super()._on_step()  # save_freq = 1: always saves
-        self._due = False
+        self._schedule.due = False
         buffers = sorted(Path(self.save_path).glob("model_replay_buffer_*_steps.pkl"), key=checkpoint_steps)
         for old in buffers[:-1]:
             old.unlink()
@@ -392,9 +386,27 @@ class RunCheckpointCallback(CheckpointCallback):
             self.on_save()
 
 
-def _next_multiple(timesteps: int, every: int) -> int | None:
-    """The first multiple of ``every`` above ``timesteps``; None if ``every`` is 0 (never)."""
-    return (timesteps // every + 1) * every if every > 0 else None
+class DueEvery:
+    """The schedule of evaluations and checkpoints (module docstring): due once the step count passes a multiple.
+
+    ``due`` becomes True when ``count`` sees a step count at or past the next multiple of
+    ``every`` above ``timesteps`` (the count a run starts from), and stays True until the owner
+    acts and sets it back to False; ``every`` = 0 is never due.
+    """
+
+    def __init__(self, every: int, timesteps: int) -> None:
+        self.every = every
+        self.due = False
+        self._next = self._next_multiple(timesteps)
+
+    def _next_multiple(self, timesteps: int) -> int | None:
+        return (timesteps // self.every + 1) * self.every if self.every > 0 else None
+
+    def count(self, timesteps: int) -> None:
+        """Note the step count after an env step (total over the vectorised envs)."""
+        if self._next is not None and timesteps >= self._next:
+            self._next = self._next_multiple(timesteps)
+            self.due = True
 
 
 def checkpoint_steps(path: Path) -> int:
