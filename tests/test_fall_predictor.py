@@ -244,7 +244,9 @@ def test_check_counts_what_a_predictor_flags_on_fresh_decisions(tmp_path):
                                       "recoveries_flagged": 1, "recovery_seeds_flagged": [2]}  # fmt: skip
 
 
-@pytest.mark.parametrize(("flag", "value"), [("--jobs", "0"), ("--episodes", "-5"), ("--episodes", "two")])
+@pytest.mark.parametrize(
+    ("flag", "value"), [("--jobs", "0"), ("--episodes", "-5"), ("--episodes", "two"), ("--jobs", "inf")]
+)
 def test_the_fit_command_rejects_bad_counts_before_running(tmp_path, capsys, flag, value):
     from train.fall_predictor import main
 

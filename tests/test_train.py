@@ -202,6 +202,15 @@ def test_eval_env_kwargs_evaluate_in_another_setting_and_stay_with_the_run(ppo_r
     assert "--eval-env-kwargs: " in capsys.readouterr().err and not (tmp_path / "bad" / "ppo").exists()
 
 
+@pytest.mark.parametrize("value", ["inf", "nan", "1e400", "2.5", "0", "ten"])
+def test_train_rejects_a_timestep_count_that_is_not_a_whole_number_before_running(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "ppo", "--timesteps", value, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert f"argument --timesteps: must be an integer >= 1, got '{value}'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
 def _pendulum_ppo(seed: int = 0):
     from stable_baselines3 import PPO
 

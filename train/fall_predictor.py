@@ -45,6 +45,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from agents.fall_predictor import FallPredictor, frame, stacked
+from train.arguments import count
 from train.residual_sensitivity import GATED_CARD
 
 FIRST_SEED = 100_000  # reset seeds FIRST_SEED .. FIRST_SEED + episodes - 1
@@ -177,17 +178,6 @@ def check(predictor: FallPredictor, rows: list[dict]) -> dict:
     }
 
 
-def _positive_int(text: str) -> int:
-    """An argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return value
-
-
 def main(argv: list[str]) -> int:
     """``python -m train.fall_predictor OUT.json [--episodes N] [--jobs J] [--e-on M] [--env-kwargs JSON]``.
 
@@ -196,8 +186,8 @@ def main(argv: list[str]) -> int:
     """
     parser = argparse.ArgumentParser(prog="python -m train.fall_predictor", description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, nargs="?")
-    parser.add_argument("--episodes", type=_positive_int, default=3000)
-    parser.add_argument("--jobs", type=_positive_int, default=1)
+    parser.add_argument("--episodes", type=count(1), default=3000)
+    parser.add_argument("--jobs", type=count(1), default=1)
     parser.add_argument("--e-on", type=float, default=0.035, help="the gate's e_on [m]")
     parser.add_argument("--env-kwargs", type=json.loads, default=None, help="the residual env's kwargs (JSON)")
     parser.add_argument("--check", default=None, help="a fitted predictor to check on fresh episodes")

@@ -18,24 +18,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from train.arguments import count
 from train.hyperparameters import ALGORITHMS
 from viscobal.commands import Command, check_writable_dir
 from viscobal_env.errors import ConfigError
-
-
-def _count(minimum: int):
-    """An argparse type: an integer >= ``minimum``, also written like 5e6."""
-
-    def parse(text: str) -> int:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}") from None
-        if value != int(value) or value < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
-        return int(value)
-
-    return parse
 
 
 def _existing_file(text: str) -> Path:
@@ -106,10 +92,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override hyperparameter entry keys, same syntax (e.g. n_steps=512 learning_rate='\"lin_1e-4\"')",
     )
-    parser.add_argument("--timesteps", type=_count(1), help="total env steps per run (default: the file's n_timesteps)")
-    parser.add_argument("--seeds", type=_count(0), nargs="+", default=[0], help="run seeds, one run each (default 0)")
-    parser.add_argument("--jobs", type=_count(1), default=1, help="seeds run at once, one process each (default 1)")
-    parser.add_argument("--n-envs", type=_count(1), help="training envs per run (default: the file's n_envs)")
+    parser.add_argument("--timesteps", type=count(1), help="total env steps per run (default: the file's n_timesteps)")
+    parser.add_argument("--seeds", type=count(0), nargs="+", default=[0], help="run seeds, one run each (default 0)")
+    parser.add_argument("--jobs", type=count(1), default=1, help="seeds run at once, one process each (default 1)")
+    parser.add_argument("--n-envs", type=count(1), help="training envs per run (default: the file's n_envs)")
     parser.add_argument(
         "--out", default="runs/train", help="output directory; runs go to OUT/ALGO/seed-SEED (default runs/train)"
     )
@@ -127,16 +113,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--eval-freq",
-        type=_count(0),
+        type=count(0),
         default=100_000,
         help="evaluate every so many total env steps, and at the start and end (0: start and end only; default 100000)",
     )
     parser.add_argument(
-        "--eval-episodes", type=_count(1), default=5, help="episodes per evaluation, fixed seeds (default 5)"
+        "--eval-episodes", type=count(1), default=5, help="episodes per evaluation, fixed seeds (default 5)"
     )
     parser.add_argument(
         "--checkpoint-freq",
-        type=_count(0),
+        type=count(0),
         default=500_000,
         help="checkpoint every so many total env steps, and at the end (0: end only; default 500000)",
     )
@@ -150,7 +136,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--torch-threads",
-        type=_count(1),
+        type=count(1),
         default=1,
         help="torch threads per run (default 1: on 2 shared cores torch's default thread count made PPO "
         "2.4-10x slower, its threads waiting on each other)",
