@@ -1,8 +1,11 @@
 """Learning curves from training logs: timesteps vs the paper's costs, the fall rate and the return.
 
 Each run directory of ``viscobal train`` holds ``eval.jsonl``: one row per evaluation (fixed
-seeds, deterministic actions) with ``timesteps``, ``mean_state_cost_m`` (over the episodes
-that stood), ``mean_snap_cost_m_s4``, ``fall_rate`` and ``mean_reward`` (the mean return). For
+seeds, deterministic actions) with ``timesteps``, ``mean_state_cost_m`` and
+``mean_snap_cost_m_s4`` (means over all the evaluation episodes, each episode's cost over the
+steps it lasted: a fall counts with its cost up to the fall, so where most episodes fall these
+panels describe the falls more than the standing), ``fall_rate`` and ``mean_reward`` (the mean
+return). For
 one algorithm, the runs of every training seed are drawn together: the mean over seeds and,
 with two or more seeds, the 95 % t-interval of that mean at each evaluation step. Every seed
 given is drawn; none is dropped. A ``reference`` (e.g. a residual's base controller alone on
@@ -26,8 +29,8 @@ from eval.grid import agent_label  # noqa: E402
 
 #: (eval.jsonl key, axis label, log scale, upper bound of the quantity or None)
 PANELS = (
-    ("mean_state_cost_m", "state cost [m]", True, None),
-    ("mean_snap_cost_m_s4", "snap cost [m/s$^4$]", True, None),
+    ("mean_state_cost_m", "state cost [m]\n(falls: to the fall)", True, None),
+    ("mean_snap_cost_m_s4", "snap cost [m/s$^4$]\n(falls: to the fall)", True, None),
     ("fall_rate", "fall rate", False, 1.0),
     ("mean_reward", "mean return", False, None),
 )
