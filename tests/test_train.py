@@ -273,7 +273,9 @@ def test_residual_warm_start_actor_warmup_is_the_actor_learning_rate_times_the_r
         optimizer.step()
     for (p, t), b in zip(pairs, before, strict=True):
         assert not torch.equal(p, b)  # every tensor moved (actor by a quarter of Adam's step)
-        torch.testing.assert_close(p.detach(), t.detach(), rtol=0, atol=1e-7)
+        # the two paths round differently by ~1 ulp; a missing ramp would be off by 3/4 of Adam's step (~2e-4)
+        ulp = torch.finfo(torch.float32).eps * max(1.0, t.abs().max().item())
+        torch.testing.assert_close(p.detach(), t.detach(), rtol=0, atol=4 * ulp)
     warm_start.on_training_end()
     assert not policy.optimizer._optimizer_step_pre_hooks and not policy.optimizer._optimizer_step_post_hooks
 
