@@ -23,6 +23,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from eval.grid import agent_label  # noqa: E402
@@ -34,6 +35,13 @@ PANELS = (
     ("fall_rate", "fall rate", False, 1.0),
     ("mean_reward", "mean return", False, None),
 )
+
+
+def steps_tick_label(steps: float, _position=None) -> str:
+    """A timestep tick, short enough not to run into its neighbours: 0, 250k, 1.5M."""
+    if steps >= 1e6:
+        return f"{steps / 1e6:g}M"
+    return f"{steps / 1e3:g}k" if steps else "0"
 
 
 def read_eval_log(run_dir: str | Path) -> list[dict]:
@@ -81,6 +89,7 @@ def learning_curve_figure(
                     low, high = np.maximum(low, 0.0), np.minimum(high, upper)
                 ax.fill_between(x, low, high, alpha=0.25)
             ax.set_xlabel("timesteps")
+            ax.xaxis.set_major_formatter(FuncFormatter(steps_tick_label))
             ax.set_ylabel(ylabel)
             if log_scale:
                 ax.set_yscale("log")

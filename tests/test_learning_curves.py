@@ -11,6 +11,7 @@ from eval.learning_curves import (
     mean_and_interval,
     plot_learning_curves,
     plot_shipped_learning_curves,
+    steps_tick_label,
 )
 
 
@@ -71,3 +72,8 @@ def test_one_figure_per_shipped_algorithm_with_every_seed(tmp_path):
     paths = plot_shipped_learning_curves(tmp_path / "figures", agents)
     assert [p.name for p in paths] == ["learning_curves_ppo.png", "learning_curves_residual_ppo.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def test_timestep_ticks_are_short():
+    ticks = [steps_tick_label(v) for v in (0, 50_000, 250_000, 1_000_000, 1_500_000)]
+    assert ticks == ["0", "50k", "250k", "1M", "1.5M"]
