@@ -98,12 +98,12 @@ def learning_curve_figure(
         if reference is not None and reference.get(key) is not None:
             reference_line = ax.axhline(reference[key], color="black", linestyle="--", linewidth=1.0)
     handles, labels = axes[0].get_legend_handles_labels()
-    if reference_line is not None:  # one legend, on the first panel, with the reference's entry
+    if reference_line is not None:  # one legend, below the panels, with the reference's entry
         handles, labels = [*handles, reference_line], [*labels, reference_label]
-    axes[0].legend(handles, labels, fontsize=8)
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.08, 1.0, 1.0))  # room for the legend, which covered the first panel's data
     return fig
 
 

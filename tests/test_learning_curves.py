@@ -52,9 +52,9 @@ def test_one_legend_names_every_run_and_the_reference(tmp_path):
     dirs = _two_seed_logs(tmp_path)
     base = {"fall_rate": 0.5, "mean_reward": 12.0, "mean_state_cost_m": None}
     fig = learning_curve_figure({"ppo": dirs, "sac": dirs[:1]}, reference=base, reference_label="TSID-Adm")
-    legends = [ax.get_legend() for ax in fig.axes]
-    assert len(fig.axes) == len(PANELS) and legends[0] is not None and legends[1:] == [None] * (len(PANELS) - 1)
-    assert [t.get_text() for t in legends[0].get_texts()] == ["ppo (2 seeds)", "sac (1 seed)", "TSID-Adm"]
+    assert len(fig.axes) == len(PANELS) and [ax.get_legend() for ax in fig.axes] == [None] * len(PANELS)
+    assert len(fig.legends) == 1  # below the panels, not over one
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["ppo (2 seeds)", "sac (1 seed)", "TSID-Adm"]
     dashed = [line for ax in fig.axes for line in ax.get_lines() if line.get_linestyle() == "--"]
     assert sorted(line.get_ydata()[0] for line in dashed) == [0.5, 12.0]  # the state cost has no reference
 
