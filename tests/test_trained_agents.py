@@ -119,6 +119,16 @@ def test_residual_vs_base_compares_on_the_same_episodes(tmp_path):
     assert all(beyond[key] <= mine[key] for key in counts)
 
 
+def test_residual_vs_base_extends_a_comparison_from_a_first_episode(capsys):
+    from train.residual_vs_base import episode_seeds, main
+
+    assert episode_seeds(3)[1:] == episode_seeds(2, first_episode=1)  # 100 then 200 more = the first 300
+    assert main(["2", str(RESIDUAL_RUNS[0]), "--first-episode", "-1"]) == 2
+    assert "--first-episode must be an integer >= 0 (an episode index), got '-1'" in capsys.readouterr().err
+    assert main(["2", str(RESIDUAL_RUNS[0]), "--first-episode"]) == 2
+    assert "--first-episode needs an integer >= 0" in capsys.readouterr().err
+
+
 TRIALS = Path(__file__).parents[1] / "agents" / "trials"
 #: The gated residuals: the shipped ones (agents/trained/README.md) and the trial before them.
 GATED_RUNS = sorted(p.parent for p in TRAINED.glob("residual-ppo-gated/seed-*/model.zip")) + sorted(

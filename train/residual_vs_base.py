@@ -3,21 +3,23 @@
     python -m train.residual_vs_base 30 agents/trained/residual-ppo/seed-0 agents/trained/residual-ppo/seed-1
     python -m train.residual_vs_base 30 RUN_DIR --env-kwargs '{"residual_scale": 0.2, ...}'
     python -m train.residual_vs_base 100 RUN_DIR ... --figure curves.png
+    python -m train.residual_vs_base 200 RUN_DIR ... --first-episode 100
 
 runs the residual env of the first agent's card (its training distribution; ``--env-kwargs``
-another) for ``n`` fresh episodes (reset seeds ``EVAL_SEED_BASE + 10000 + k``, none of them a
-training or evaluation episode) once with a zero residual -- the base controller alone -- and
-once per agent, every agent in that one env, and prints per policy: the fall rate, the mean
-return, the mean state cost of the episodes that stood, the median snap cost, and per agent the
-episodes where it fell while the base stood (and the reverse), those where its return is lower,
-those where its gate opened (a gated residual: elsewhere it is the base bit for bit; with a
-predicted-fall gate also its decisions, the predicted falls and how many of them the base
-stood, and the predicted recoveries the base fell in), and, over the episodes both stood, how
-many have a higher state or snap cost and the largest ratio of each to the base's.
-``never_worse`` is the verdict of that check, episode by episode: no fall where the base stood,
-no lower return, and, where both stood, neither cost higher than the base's; ``worse_episodes``
-lists the episodes that break it, each with both outcomes. This is the check behind "never
-worse than its base" in README.md.
+another) for ``n`` fresh episodes (episode k has the reset seed ``EVAL_SEED_BASE + 10000 + k``,
+k = 0..n-1, or from ``--first-episode`` K on, K..K+n-1, to extend an earlier comparison without
+redoing it; none of them a training or evaluation episode) once with a zero residual -- the
+base controller alone -- and once per agent, every agent in that one env, and prints per
+policy: the fall rate, the mean return, the mean state cost of the episodes that stood, the
+median snap cost, and per agent the episodes where it fell while the base stood (and the
+reverse), those where its return is lower, those where its gate opened (a gated residual:
+elsewhere it is the base bit for bit; with a predicted-fall gate also its decisions, the
+predicted falls and how many of them the base stood, and the predicted recoveries the base fell
+in), and, over the episodes both stood, how many have a higher state or snap cost and the
+largest ratio of each to the base's. ``never_worse`` is the verdict of that check, episode by
+episode: no fall where the base stood, no lower return, and, where both stood, neither cost
+higher than the base's; ``worse_episodes`` lists the episodes that break it, each with both
+outcomes. This is the check behind "never worse than its base" in README.md.
 
 ``paired`` asks the same of the episode set rather than of each episode: the agent-minus-base
 difference per episode, its mean and a 95 % paired bootstrap interval (percentile, 10,000
@@ -302,27 +304,37 @@ def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None
     }
 
 
-def compare(run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None = None) -> dict:
+def episode_seeds(n_episodes: int, first_episode: int = 0) -> list[int]:
+    """The reset seeds of episodes ``first_episode`` .. ``first_episode + n_episodes - 1`` (module docstring)."""
+    from train.callbacks import EVAL_SEED_BASE
+
+    return [EVAL_SEED_BASE + 10_000 + k for k in range(first_episode, first_episode + n_episodes)]
+
+
+def compare(
+    run_dirs: list[str | Path], n_episodes: int, env_kwargs: dict | None = None, first_episode: int = 0
+) -> dict:
     """The base alone and each residual agent of ``run_dirs`` on the same ``n_episodes`` episodes.
 
     The episodes are drawn from ``env_kwargs`` (the residual env's arguments), by default the
-    first agent's own: its training distribution.
+    first agent's own: its training distribution; they are episodes ``first_episode`` on.
     """
     import gymnasium as gym
     import torch
 
     import viscobal_env  # noqa: F401  (registers the ids)
     from agents.loader import load_agent
-    from train.callbacks import EVAL_SEED_BASE, run_episodes
+    from train.callbacks import run_episodes
 
     torch.set_num_threads(1)
     agents = [load_agent(d) for d in run_dirs]
     env = gym.make(agents[0].env_id, **(agents[0].env_kwargs if env_kwargs is None else env_kwargs))
-    seeds = [EVAL_SEED_BASE + 10_000 + k for k in range(n_episodes)]
+    seeds = episode_seeds(n_episodes, first_episode)
     base, twins = base_realisations(env, seeds)
     rounding = [envelope(list(r)) for r in zip(base, *twins, strict=True)]
     out = {
         "episodes": n_episodes,
+        "first_episode": first_episode,
         "env_kwargs": env_kwargs or agents[0].env_kwargs,
         "base": summary(base),
         "base_rounding_spread": rounding_spread(base, twins),
@@ -396,21 +408,25 @@ def _option(argv: list[str], name: str, what: str) -> tuple[str | None, list[str
 
 
 def main(argv: list[str]) -> int:
-    """``python -m train.residual_vs_base N RUN_DIR ... [--env-kwargs JSON] [--figure PNG]``: JSON on stdout."""
+    """``python -m train.residual_vs_base N RUN_DIR ... [--env-kwargs JSON] [--figure PNG] [--first-episode K]``."""
+    usage = (
+        "usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ... [--env-kwargs JSON] "
+        "[--figure PNG] [--first-episode K]"
+    )
     try:
         env_kwargs, argv = _option(argv, "--env-kwargs", "a JSON object")
         figure, argv = _option(argv, "--figure", "a PNG path")
+        first, argv = _option(argv, "--first-episode", "an integer >= 0")
     except ValueError as exc:
         print(exc, file=sys.stderr)
         return 2
-    if len(argv) < 2 or not argv[0].isdigit() or int(argv[0]) < 1:
-        print(
-            "usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ... [--env-kwargs JSON] "
-            "[--figure PNG]",
-            file=sys.stderr,
-        )
+    if first is not None and not first.isdigit():
+        print(f"--first-episode must be an integer >= 0 (an episode index), got {first!r}", file=sys.stderr)
         return 2
-    out = compare(argv[1:], int(argv[0]), None if env_kwargs is None else json.loads(env_kwargs))
+    if len(argv) < 2 or not argv[0].isdigit() or int(argv[0]) < 1:
+        print(usage, file=sys.stderr)
+        return 2
+    out = compare(argv[1:], int(argv[0]), None if env_kwargs is None else json.loads(env_kwargs), int(first or 0))
     if figure is not None:
         plot_curves(argv[1:], out, figure)
     print(json.dumps(out, indent=1))
