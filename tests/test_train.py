@@ -250,6 +250,8 @@ def test_residual_warm_start_actor_warmup_is_the_actor_learning_rate_times_the_r
     model.set_logger(configure_logger(None, []))
     warm_start.init_callback(model)
     warm_start.on_training_start(locals(), globals())
+    warm_start.on_training_start(locals(), globals())  # as after a learn() that raised: one ramp, not two
+    assert len(model.policy.optimizer._optimizer_step_post_hooks) == 1
     model.num_timesteps = 2000  # s = (2000 - 1000) / 4000
     warm_start.on_rollout_end()
     assert warm_start.actor_step_scale() == 0.25

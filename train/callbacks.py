@@ -293,6 +293,7 @@ class ResidualWarmStart(BaseCallback):
             with torch.no_grad():
                 for tensor in self.model.policy.action_net.parameters():
                     tensor.zero_()
+        self._remove_hooks()  # a learn() that raised never reached _on_training_end
         if self.actor_warmup_steps > 0:
             optimizer = self.model.policy.optimizer
             self._hooks = [
@@ -336,6 +337,9 @@ class ResidualWarmStart(BaseCallback):
     def _on_training_end(self) -> None:
         for tensor in self._actor:
             tensor.requires_grad_(True)
+        self._remove_hooks()
+
+    def _remove_hooks(self) -> None:
         for hook in self._hooks:
             hook.remove()
         self._hooks = []
