@@ -255,3 +255,13 @@ def test_the_fit_command_rejects_bad_counts_before_running(tmp_path, capsys, fla
     assert exc.value.code == 2
     assert f"argument {flag}: must be an integer >= 1, got '{value}'" in capsys.readouterr().err
     assert not (tmp_path / "p.json").exists()
+
+
+def test_the_fit_command_rejects_bad_env_kwargs_before_running(tmp_path, capsys):
+    from train.fall_predictor import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([str(tmp_path / "p.json"), "--env-kwargs", "residual_scale=0.2", "gate_com_error=[0.035,"])
+    assert exc.value.code == 2
+    assert "--env-kwargs gate_com_error: '[0.035,' is not a JSON value" in capsys.readouterr().err
+    assert not (tmp_path / "p.json").exists()

@@ -123,10 +123,18 @@ def test_residual_vs_base_extends_a_comparison_from_a_first_episode(capsys):
     from train.residual_vs_base import episode_seeds, main
 
     assert episode_seeds(3)[1:] == episode_seeds(2, first_episode=1)  # 100 then 200 more = the first 300
-    assert main(["2", str(RESIDUAL_RUNS[0]), "--first-episode", "-1"]) == 2
-    assert "--first-episode must be an integer >= 0 (an episode index), got '-1'" in capsys.readouterr().err
-    assert main(["2", str(RESIDUAL_RUNS[0]), "--first-episode"]) == 2
-    assert "--first-episode needs an integer >= 0" in capsys.readouterr().err
+    run = str(RESIDUAL_RUNS[0])
+    for argv, message in [
+        (["2", run, "--first-episode", "-1"], "argument --first-episode: must be an integer >= 0, got '-1'"),
+        (["2", run, "--first-episode", "1.5"], "argument --first-episode: must be an integer >= 0, got '1.5'"),
+        (["2", run, "--first-episode"], "argument --first-episode: expected one argument"),
+        (["inf", run], "argument episodes: must be an integer >= 1, got 'inf'"),
+        (["2", run, "--env-kwargs", "gate_predictor=tsid-adm-hard"], "is not a JSON value"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
 
 
 TRIALS = Path(__file__).parents[1] / "agents" / "trials"

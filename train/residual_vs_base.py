@@ -2,12 +2,14 @@
 
     python -m train.residual_vs_base 30 agents/trained/residual-ppo/seed-0 agents/trained/residual-ppo/seed-1
     python -m train.residual_vs_base 30 RUN_DIR --env-kwargs '{"residual_scale": 0.2, ...}'
+    python -m train.residual_vs_base 30 RUN_DIR --env-kwargs '{...}' gate_predictor='"tsid-adm-hard"'
     python -m train.residual_vs_base 100 RUN_DIR ... --figure curves.png
     python -m train.residual_vs_base 200 RUN_DIR ... --first-episode 100
 
 runs the residual env of the first agent's card (its training distribution; ``--env-kwargs``
-another) for ``n`` fresh episodes (episode k has the reset seed ``EVAL_SEED_BASE + 10000 + k``,
-k = 0..n-1, or from ``--first-episode`` K on, K..K+n-1, to extend an earlier comparison without
+another, as JSON objects and KEY=VALUE tokens like ``viscobal train``'s, later keys winning) for
+``n`` fresh episodes (episode k has the reset seed ``EVAL_SEED_BASE + 10000 + k``, k = 0..n-1, or
+from ``--first-episode`` K on, K..K+n-1, to extend an earlier comparison without
 redoing it; none of them a training or evaluation episode) once with a zero residual -- the
 base controller alone -- and once per agent, every agent in that one env, and prints per
 policy: the fall rate, the mean return, the mean state cost of the episodes that stood, the
@@ -59,11 +61,15 @@ alone on the first run's evaluation episodes as the dashed reference.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from train.arguments import count, parse_kwargs
+from viscobal_env.errors import ConfigError
 
 
 class ConstantResidual:
@@ -398,37 +404,27 @@ def plot_curves(run_dirs: list[str | Path], out: dict, path: str | Path) -> Path
     )
 
 
-def _option(argv: list[str], name: str, what: str) -> tuple[str | None, list[str]]:
-    if name not in argv:
-        return None, argv
-    at = argv.index(name)
-    if at + 1 >= len(argv):
-        raise ValueError(f"{name} needs {what}")
-    return argv[at + 1], argv[:at] + argv[at + 2 :]
-
-
 def main(argv: list[str]) -> int:
-    """``python -m train.residual_vs_base N RUN_DIR ... [--env-kwargs JSON] [--figure PNG] [--first-episode K]``."""
-    usage = (
-        "usage: python -m train.residual_vs_base N_EPISODES RESIDUAL_RUN_DIR ... [--env-kwargs JSON] "
-        "[--figure PNG] [--first-episode K]"
-    )
-    try:
-        env_kwargs, argv = _option(argv, "--env-kwargs", "a JSON object")
-        figure, argv = _option(argv, "--figure", "a PNG path")
-        first, argv = _option(argv, "--first-episode", "an integer >= 0")
-    except ValueError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    if first is not None and not first.isdigit():
-        print(f"--first-episode must be an integer >= 0 (an episode index), got {first!r}", file=sys.stderr)
-        return 2
-    if len(argv) < 2 or not argv[0].isdigit() or int(argv[0]) < 1:
-        print(usage, file=sys.stderr)
-        return 2
-    out = compare(argv[1:], int(argv[0]), None if env_kwargs is None else json.loads(env_kwargs), int(first or 0))
-    if figure is not None:
-        plot_curves(argv[1:], out, figure)
+    """``python -m train.residual_vs_base N RUN_DIR ... [--env-kwargs K=V ...] [--figure PNG] [--first-episode K]``."""
+    parser = argparse.ArgumentParser(prog="python -m train.residual_vs_base", description=__doc__.splitlines()[0])
+    parser.add_argument("episodes", type=count(1), help="the number of episodes N")
+    parser.add_argument("run_dirs", nargs="+", help="residual training runs (viscobal train's seed-S)")
+    parser.add_argument(
+        "--env-kwargs", nargs="+", metavar="K=V", default=None,
+        help="the residual env's settings (KEY=VALUE in JSON, or JSON objects), instead of the first card's",
+    )  # fmt: skip
+    parser.add_argument("--figure", type=Path, default=None, help="draw the runs' learning curves into this PNG")
+    parser.add_argument("--first-episode", type=count(0), default=0, help="compare on episodes K..K+N-1")
+    args = parser.parse_args(argv)
+    env_kwargs = None
+    if args.env_kwargs is not None:
+        try:
+            env_kwargs = parse_kwargs("--env-kwargs", args.env_kwargs)
+        except ConfigError as exc:
+            parser.error(str(exc))
+    out = compare(args.run_dirs, args.episodes, env_kwargs, args.first_episode)
+    if args.figure is not None:
+        plot_curves(args.run_dirs, out, args.figure)
     print(json.dumps(out, indent=1))
     return 0
 

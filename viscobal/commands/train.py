@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from train.arguments import count
+from train.arguments import count, parse_kwargs
 from train.hyperparameters import ALGORITHMS
 from viscobal.commands import Command, check_writable_dir
 from viscobal_env.errors import ConfigError
@@ -29,36 +29,6 @@ def _existing_file(text: str) -> Path:
     if not path.is_file():
         raise argparse.ArgumentTypeError(f"no such file: {text!r}")
     return path
-
-
-def parse_kwargs(flag: str, tokens: list[str]) -> dict[str, Any]:
-    """``{"k": v, ...}`` from JSON objects and KEY=VALUE tokens (VALUE parsed as JSON); later keys win.
-
-    Raises:
-        ConfigError: a token that is neither, or a VALUE that is not JSON, naming the key.
-    """
-    out: dict[str, Any] = {}
-    for token in tokens:
-        if token.lstrip().startswith("{"):
-            try:
-                value = json.loads(token)
-            except json.JSONDecodeError as exc:
-                raise ConfigError(f"{flag}: {token!r} is not a JSON object ({exc})") from None
-            if not isinstance(value, dict):
-                raise ConfigError(f"{flag}: {token!r} is not a JSON object")
-            out.update(value)
-            continue
-        key, sep, text = token.partition("=")
-        if not sep or not key.isidentifier():
-            raise ConfigError(f"{flag}: expected KEY=VALUE (VALUE in JSON) or a JSON object, got {token!r}")
-        try:
-            out[key] = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ConfigError(
-                f"{flag} {key}: {text!r} is not a JSON value ({exc.msg}); "
-                f"write strings in JSON quotes, e.g. {key}='\"{text}\"'"
-            ) from None
-    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
