@@ -250,8 +250,8 @@ def test_residual_warm_start_actor_warmup_is_the_actor_learning_rate_times_the_r
     model.set_logger(configure_logger(None, []))
     warm_start.init_callback(model)
     warm_start.on_training_start(locals(), globals())
-    warm_start.on_training_start(locals(), globals())  # as after a learn() that raised: one ramp, not two
-    assert len(model.policy.optimizer._optimizer_step_post_hooks) == 1
+    # as after a learn() that raised; two ramps would move the actor by s^2 = 1/16 of Adam's step
+    warm_start.on_training_start(locals(), globals())
     model.num_timesteps = 2000  # s = (2000 - 1000) / 4000
     warm_start.on_rollout_end()
     assert warm_start.actor_step_scale() == 0.25
@@ -276,10 +276,24 @@ def test_residual_warm_start_actor_warmup_is_the_actor_learning_rate_times_the_r
     for (p, t), b in zip(pairs, before, strict=True):
         assert not torch.equal(p, b)  # every tensor moved (actor by a quarter of Adam's step)
         # the two paths round differently by ~1 ulp; a missing ramp would be off by 3/4 of Adam's step (~2e-4)
-        ulp = torch.finfo(torch.float32).eps * max(1.0, t.abs().max().item())
-        torch.testing.assert_close(p.detach(), t.detach(), rtol=0, atol=4 * ulp)
+        _assert_within_ulps(p, t, 4)
+    # after training the hooks are gone: the next step is plain Adam's (a left-over ramp would make the actor's 1/4)
     warm_start.on_training_end()
-    assert not policy.optimizer._optimizer_step_pre_hooks and not policy.optimizer._optimizer_step_post_hooks
+    twin.load_state_dict(policy.state_dict())
+    plain = torch.optim.Adam(twin.parameters(), lr=lr, eps=policy.optimizer.defaults["eps"])
+    plain.load_state_dict(copy.deepcopy(policy.optimizer.state_dict()))  # its moments, not shared
+    for net, optimizer in ((policy, policy.optimizer), (twin, plain)):
+        optimizer.zero_grad()
+        values, log_prob, _ = net.evaluate_actions(observations, actions)
+        (values.square().mean() - log_prob.mean()).backward()
+        optimizer.step()
+    for p, t in zip(policy.parameters(), twin.parameters(), strict=True):
+        _assert_within_ulps(p, t, 4)
+
+
+def _assert_within_ulps(p: torch.Tensor, t: torch.Tensor, ulps: int) -> None:
+    ulp = torch.finfo(torch.float32).eps * max(1.0, t.abs().max().item())
+    torch.testing.assert_close(p.detach(), t.detach(), rtol=0, atol=ulps * ulp)
 
 
 def test_callback_key_builds_fresh_callbacks_and_names_bad_ones():
