@@ -49,8 +49,9 @@ grid these are the sets stable on both the noiseless and the noisy version of th
 (where one exists) with the lowest state cost. The base estimates its state as in the study:
 through the momentum EKF in an episode with sensor noise, from the exact state otherwise
 (``estimator="by-noise"``, the default; "kinematic" or "ekf" fix one for every episode).
-Gain sets for a stiffness the gain file lacks are designed once per process and cached
-(``controllers.registry``), not at each reset.
+A stiffness the gain file lacks costs no LQR solve at reset: the LQR gains do not depend on
+the ground and are solved once per process (``controllers.lqr_tuning.lqr_gains``); a new
+stiffness only sets TSID-Adm's K_f (about 1 ms; 0.3 s while every new stiffness re-solved them).
 
 ``info["base_controller"]`` at reset records the base configuration (JSON-serialisable) and each
 step's ``info["base_action"]`` the base action of its last millisecond. If the base controller

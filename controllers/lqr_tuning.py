@@ -35,6 +35,7 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -238,7 +239,7 @@ def lqr_gains(order: int, *, w_u: float, state_weights: Sequence[float] | None =
     Raises:
         ValueError: ``order``, ``w_u`` or ``state_weights`` is out of range.
     """
-    a, b = integrator_chain(order)
+    _check_order(order)
     check_positive("w_u", w_u, f"[s^{2 * order}]")
     if state_weights is None:
         weights = np.zeros(order)
@@ -247,7 +248,19 @@ def lqr_gains(order: int, *, w_u: float, state_weights: Sequence[float] | None =
         weights = as_vector("state_weights", state_weights, order, "diag(Q)")
         for i, w in enumerate(weights):
             check_nonnegative(f"state_weights[{i}]", float(w), "[-]")
-    k, _, _ = control.lqr(a, b, np.diag(weights), np.array([[float(w_u)]]))
+    return _solved_lqr(int(order), float(w_u), tuple(float(w) for w in weights)).copy()
+
+
+@lru_cache(maxsize=256)
+def _solved_lqr(order: int, w_u: float, weights: tuple[float, ...]) -> np.ndarray:
+    """``lqr_gains``' solution, once per process for each (order, w_u, Q).
+
+    The chains do not depend on the ground, so neither does K: a controller designed for a new
+    stiffness (only TSID-Adm's K_f = c / K changes) reuses it instead of solving the Riccati
+    equation again, with the same bits.
+    """
+    a, b = integrator_chain(order)
+    k, _, _ = control.lqr(a, b, np.diag(weights), np.array([[w_u]]))
     return np.asarray(k, dtype=np.float64).ravel()
 
 

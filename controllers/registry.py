@@ -59,7 +59,12 @@ def gain_sets(name: str, alpha: float) -> list[GainSet]:
 
 @lru_cache(maxsize=256)
 def _designed(alpha: float) -> dict[str, list[GainSet]]:
-    """The gain sets of every controller designed for an alpha the gain file lacks (LQR, ~0.3 s once)."""
+    """The gain sets of every controller designed for an alpha the gain file lacks.
+
+    No Riccati equation is solved here after the first alpha of a process: the LQR gains do not
+    depend on the ground (``lqr_tuning.lqr_gains`` solves each once), only TSID-Adm's K_f does,
+    so a new alpha costs about a millisecond (it cost ~0.3 s while every alpha re-solved them).
+    """
     return tune_all([alpha])
 
 

@@ -532,6 +532,49 @@ def test_the_residual_base_gain_set_follows_the_ground_and_is_designed_once(monk
     assert len(calls) == 1 and calls[0] == [pytest.approx(0.0421, rel=1e-6)]
 
 
+def test_the_residual_base_solves_no_lqr_at_the_reset_of_a_new_ground(monkeypatch):
+    """Training draws a new stiffness every episode: the LQR gains, which do not depend on it,
+    are solved once per process (they were solved again at every reset, 0.3 s each)."""
+    import control
+
+    from controllers import lqr_tuning, registry
+
+    solves = []
+    solve = control.lqr
+    monkeypatch.setattr(control, "lqr", lambda *args: solves.append(args) or solve(*args))
+    lqr_tuning._solved_lqr.cache_clear()
+    registry._designed.cache_clear()  # as in a fresh process
+    env = gym.make("VisoElasticBalanceResidual-v0", stiffness_range=(0.02, 0.5))
+    env.reset(seed=3, options={"stiffness": 0.0421})
+    env.step(np.zeros(4))  # the base controller is built at the first step of an episode
+    first = len(solves)
+    assert first == len(lqr_tuning.TSID_RIGID_WU) + len(lqr_tuning.FLEX_K_WU)  # TSID-Adm reuses Flex-K's
+    for alpha in (0.0517, 0.233, 0.0291):
+        env.reset(seed=4, options={"stiffness": alpha})
+        env.step(np.zeros(4))
+    assert len(solves) == first
+    gains = env.unwrapped.inner.base._controllers[0].gains  # soft ground (alpha < 0.03): set 2
+    stiffness = gains.design["stiffness"]  # the nominal stiffness the observation gave
+    assert stiffness == pytest.approx(0.0291 * lqr_tuning.NOMINAL_STIFFNESS, rel=1e-6)
+    solves.clear()
+    lqr_tuning._solved_lqr.cache_clear()
+    fresh = lqr_tuning.design_tsid_adm(lqr_tuning.FLEX_K_WU[2], stiffness=stiffness)
+    assert len(solves) == 1 and np.array_equal(gains.to_array(), fresh.to_array())  # a solve of its own: same bits
+
+
+def test_cached_lqr_gains_are_the_solvers_own_bits_and_cannot_be_corrupted():
+    import control
+
+    from controllers import lqr_tuning
+
+    a, b = lqr_tuning.integrator_chain(4)
+    k, _, _ = control.lqr(a, b, np.diag([1.0, 0.0, 0.0, 0.0]), np.array([[1e-9]]))
+    first = lqr_tuning.lqr_gains(4, w_u=1e-9)
+    assert np.array_equal(first, np.asarray(k).ravel())  # the same call, so the same bits
+    first[:] = 0.0  # a caller's copy: the cached solution is untouched
+    assert np.array_equal(lqr_tuning.lqr_gains(4, w_u=1e-9), np.asarray(k).ravel())
+
+
 def test_paper_noisy_conditions_and_coulomb_are_drawn_per_episode():
     env = VisoElasticBalanceEnv(noise_probability=0.5, filter_with_noise=True, coulomb_probability=0.5)
     drawn = set()

@@ -263,6 +263,44 @@ def bench_env_step_tsid_adm(runs: int) -> list[float]:
     return _env_step_times(env, lambda obs, start: policy.predict(obs, episode_start=np.array([start]))[0], 50 * runs)
 
 
+def bench_residual_env_step(runs: int) -> list[float]:
+    """One ``VisoElasticBalanceResidual-v0`` step with a zero residual, default settings.
+
+    A step is the residual's policy period: ten 1 kHz steps of TSID-Adm (gain set by ground, EKF in
+    noisy episodes) and the robot. Episodes start on a newly drawn ground each time.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    import viscobal_env  # noqa: F401
+
+    env = gym.make("VisoElasticBalanceResidual-v0")
+    action = np.zeros(4, dtype=np.float32)
+    return _env_step_times(env, lambda obs, start: action, 5 * runs)
+
+
+def bench_residual_env_reset(runs: int) -> list[float]:
+    """A ``VisoElasticBalanceResidual-v0`` episode start on a newly drawn ground: reset and first step.
+
+    The first step builds the TSID-Adm base for the episode's nominal stiffness (its gain set,
+    designed for a stiffness the gain file lacks), so the two are timed together.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    import viscobal_env  # noqa: F401
+
+    env = gym.make("VisoElasticBalanceResidual-v0")
+    env.reset(seed=0)
+    action = np.zeros(4, dtype=np.float32)
+
+    def start() -> None:
+        env.reset()
+        env.step(action)
+
+    return _per_call(start, 1, max(3, runs // 3))
+
+
 def bench_env_render_rgb_array(runs: int) -> list[float]:
     """One ``render()`` of a 480 x 480 rgb_array frame while the robot moves (soft ground)."""
     import gymnasium as gym
@@ -316,6 +354,8 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
         "env_step": bench_env_step,
         "env_reset": bench_env_reset,
         "env_step_tsid-adm": bench_env_step_tsid_adm,
+        "residual_env_step": bench_residual_env_step,
+        "residual_env_reset": bench_residual_env_reset,
         "env_render_rgb_array": bench_env_render_rgb_array,
         "vector_env_step_n32": bench_vector_env_step_n32,
         "sync_vector_env_step_n32": bench_sync_vector_env_step_n32,
