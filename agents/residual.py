@@ -67,7 +67,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.controller_policy import ControllerPolicy
+from agents.controller_policy import ControllerPolicy, clip_unit
 from agents.fall_predictor import FallPredictor, frame
 from viscobal_env.actions import ActionMap
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
@@ -233,7 +233,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             gate_peak = max(gate_peak, gate)
             steps += 1
             # a failed base controller returns all-NaN, which the env takes as its give-up signal
-            total = np.clip(base + (gate * self.residual_scale) * np.clip(residual, -1.0, 1.0), -1.0, 1.0)
+            total = clip_unit(base + (gate * self.residual_scale) * clip_unit(residual))
             obs, reward, terminated, truncated, info = self.env.step(total)
             self._obs = obs
             total_reward += reward

@@ -618,3 +618,14 @@ def test_the_residual_base_estimates_through_the_ekf_in_noisy_episodes_only():
     assert info["base_controller"]["estimator"] == "by-noise"
     with pytest.raises(ValueError, match="estimator must be one of"):
         gym.make("VisoElasticBalanceResidual-v0", base_controller={"estimator": "oracle"})
+
+
+def test_clip_unit_is_np_clip_to_the_bit():
+    """The policies' 1 kHz clip: np.clip's values and dtype (float32 stays float32, NaN stays NaN)."""
+    from agents.controller_policy import clip_unit
+
+    rng = np.random.default_rng(0)
+    edges = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 1.0, -1.0, np.nextafter(1.0, 2.0), -1e300, 5e-324])
+    for x in (rng.normal(scale=2.0, size=(500, 4)), rng.normal(scale=2.0, size=(500, 4)).astype(np.float32), edges):
+        expected, got = np.clip(x, -1.0, 1.0), clip_unit(x)
+        assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
