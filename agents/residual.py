@@ -73,6 +73,7 @@ from viscobal_env.actions import ActionMap
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
 from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.errors import ConfigError
+from viscobal_env.rewards import INFO_KEYS as REWARD_INFO_KEYS
 from viscobal_env.validation import integer, is_real, mapping, real_range
 
 #: TSID-Adm's gain set by ground: (alpha upper bound, gain index), see the module docstring.
@@ -237,9 +238,8 @@ class ResidualControllerWrapper(gym.Wrapper):
             obs, reward, terminated, truncated, info = self.env.step(total)
             self._obs = obs
             total_reward += reward
-            for key, value in info.items():
-                if key.startswith("reward_"):
-                    sums[key] = sums.get(key, 0.0) + value
+            for key in REWARD_INFO_KEYS:
+                sums[key] = sums.get(key, 0.0) + info[key]
             if terminated or truncated:
                 break
         self._gate_max = max(self._gate_max, gate_peak)

@@ -42,6 +42,7 @@ from viscobal_env.falls import FallCriteria
 from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
 from viscobal_env.randomization import EpisodeFactors, Randomization
+from viscobal_env.rewards import INFO_KEYS as REWARD_INFO_KEYS
 from viscobal_env.rewards import Reward
 from viscobal_env.scenarios import NOISY_TORQUE_FILTER_HZ
 from viscobal_env.sensors import NoiseParams
@@ -61,8 +62,8 @@ STATE_INFO_KEYS = (
 )  # fmt: skip
 #: The keys a step adds to the state part.
 STEP_INFO_KEYS = (
-    "reward_alive", "reward_state", "reward_snap", "reward_fall", "action_clipped", "diverged", "fell",
-    "termination_reason", "episode_state_cost", "episode_snap_cost", "episode_steps",
+    *REWARD_INFO_KEYS, "action_clipped", "diverged", "fell", "termination_reason", "episode_state_cost",
+    "episode_snap_cost", "episode_steps",
 )  # fmt: skip
 #: (name, offset, width) of the array-valued state entries read from a robot's ``E_*`` block.
 _BLOCK_ENTRIES = (

@@ -38,6 +38,8 @@ from viscobal_env.errors import ConfigError
 from viscobal_env.jit import kernel
 
 REWARDS = ("bounded", "quadratic")
+#: The ``info`` keys of the reward's terms, which sum to the step's reward.
+INFO_KEYS = ("reward_alive", "reward_state", "reward_snap", "reward_fall")
 DEFAULT_WEIGHTS = {
     "bounded": {"alive": 0.5, "state": 0.3, "snap": 0.2, "fall": 100.0},
     "quadratic": {"alive": 1.0, "state": 1.0e4, "snap": 1.0e-6},
