@@ -233,7 +233,9 @@ class ResidualWarmStart(BaseCallback):
     (``agents/trials/README.md``, gated-residual-actor-warmup; W = 100k, 3 seeds x 400k against
     a control without it), the ramp removes the dip of the first actor update. At 100k every
     seed is within the base's rounding, where the control's seeds 1 and 2 dip by 1.7 and 2.4 (of 1780). The later
-    dips are not removed: 3 evaluations below the base at 150-250k, against the control's 4.
+    dips are not removed: 3 evaluations below the base at 150-250k, against the control's 4. At
+    the full 1M steps (gated-residual-actor-warmup-1m) it does worse than its control on every
+    per-episode count against the base, so it is off by default.
 
     Args:
         critic_only_steps: total environment steps from the start of training during which the
