@@ -51,7 +51,9 @@ through the momentum EKF in an episode with sensor noise, from the exact state o
 (``estimator="by-noise"``, the default; "kinematic" or "ekf" fix one for every episode).
 A stiffness the gain file lacks costs no LQR solve at reset: the LQR gains do not depend on
 the ground and are solved once per process (``controllers.lqr_tuning.lqr_gains``); a new
-stiffness only sets TSID-Adm's K_f (about 1 ms; 0.3 s while every new stiffness re-solved them).
+stiffness only sets TSID-Adm's K_f. A reset and first step on a new ground take 1.8-1.9 ms
+(``viscobal bench env``'s ``residual_env_reset``); while every new stiffness re-solved the 21
+Riccati equations they took 21-23 ms alone and 0.2-0.35 s with three trainings on the 2 cores.
 
 ``info["base_controller"]`` at reset records the base configuration (JSON-serialisable) and each
 step's ``info["base_action"]`` the base action of its last millisecond. If the base controller

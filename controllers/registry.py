@@ -63,7 +63,8 @@ def _designed(alpha: float) -> dict[str, list[GainSet]]:
 
     No Riccati equation is solved here after the first alpha of a process: the LQR gains do not
     depend on the ground (``lqr_tuning.lqr_gains`` solves each once), only TSID-Adm's K_f does,
-    so a new alpha costs about a millisecond (it cost ~0.3 s while every alpha re-solved them).
+    so a new alpha costs under a millisecond (it cost ~20 ms alone, ~0.3 s on a loaded machine,
+    while every alpha re-solved the 21 of them).
     """
     return tune_all([alpha])
 
