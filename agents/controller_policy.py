@@ -51,7 +51,9 @@ _V = np.r_[np.arange(_S["base_vel"].start, _S["base_vel"].stop), np.arange(_S["j
 
 
 def clip_unit(x: np.ndarray) -> np.ndarray:
-    """``np.clip(x, -1.0, 1.0)``, the same values and dtype, in half its time on 4 numbers.
+    """``np.clip(x, -1.0, 1.0)``, the same values and dtype, in about half its time on 4 numbers.
+
+    (1.5 against 2.7 us on a float64 4-vector, best of 5 x 200,000 calls, idle machine.)
 
     A 1 kHz loop (the controllers as policies, the residual env) clips a few 4-vectors every
     millisecond, where ``np.clip``'s dispatch costs more than the arithmetic. Clipping is exact,

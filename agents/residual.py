@@ -223,7 +223,7 @@ class ResidualControllerWrapper(gym.Wrapper):
         action = as_action(action)
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action must be finite (4 residual torques in [-1, 1]), got {action.tolist()}")
-        sums: dict[str, float] = {}
+        sums = dict.fromkeys(REWARD_INFO_KEYS, 0.0)
         total_reward = 0.0
         gate_sum = gate_peak = 0.0
         steps = 0
@@ -241,7 +241,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             self._obs = obs
             total_reward += reward
             for key in REWARD_INFO_KEYS:
-                sums[key] = sums.get(key, 0.0) + info[key]
+                sums[key] += info[key]
             if terminated or truncated:
                 break
         self._gate_max = max(self._gate_max, gate_peak)

@@ -403,3 +403,15 @@ def test_rl_zoo3_trains_and_enjoys_with_the_shipped_file(tmp_path):
     done = subprocess.run(enjoy, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert "Loading running average" in done.stdout
+
+
+def test_kwargs_option_merges_json_objects_and_key_value_tokens():
+    import argparse
+
+    from train.arguments import KwargsAction
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--env-kwargs", nargs="+", action=KwargsAction, default=None)
+    args = parser.parse_args(["--env-kwargs", '{"residual_scale": 0.2, "policy_period": 5}', "policy_period=10"])
+    assert args.env_kwargs == {"residual_scale": 0.2, "policy_period": 10}  # later keys win
+    assert parser.parse_args([]).env_kwargs is None

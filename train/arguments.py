@@ -54,3 +54,18 @@ def parse_kwargs(flag: str, tokens: list[str]) -> dict[str, Any]:
                 f"write strings in JSON quotes, e.g. {key}='\"{text}\"'"
             ) from None
     return out
+
+
+class KwargsAction(argparse.Action):
+    """An ``nargs="+"`` option whose tokens become one dict through ``parse_kwargs``.
+
+    A bad token is an argparse error (usage, the message naming the flag and key, exit 2), as a
+    bad count is.
+    """
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        """Store ``parse_kwargs(option_string, values)`` as the option's value."""
+        try:
+            setattr(namespace, self.dest, parse_kwargs(option_string, values))
+        except ConfigError as exc:
+            parser.error(str(exc))

@@ -45,9 +45,8 @@ import numpy as np
 from scipy.optimize import minimize
 
 from agents.fall_predictor import FallPredictor, frame, stacked
-from train.arguments import count, parse_kwargs
+from train.arguments import KwargsAction, count
 from train.residual_sensitivity import GATED_CARD
-from viscobal_env.errors import ConfigError
 
 FIRST_SEED = 100_000  # reset seeds FIRST_SEED .. FIRST_SEED + episodes - 1
 FRAMES = 10  # frames per decision
@@ -191,17 +190,12 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--jobs", type=count(1), default=1)
     parser.add_argument("--e-on", type=float, default=0.035, help="the gate's e_on [m]")
     parser.add_argument(
-        "--env-kwargs", nargs="+", metavar="K=V", default=None,
+        "--env-kwargs", nargs="+", action=KwargsAction, metavar="K=V", default=None,
         help="the residual env's settings (KEY=VALUE in JSON, or JSON objects), instead of the gated card's",
     )  # fmt: skip
     parser.add_argument("--check", default=None, help="a fitted predictor to check on fresh episodes")
     parser.add_argument("--first-seed", type=int, default=None, help="the first reset seed of --check's episodes")
     args = parser.parse_args(argv)
-    if args.env_kwargs is not None:
-        try:
-            args.env_kwargs = parse_kwargs("--env-kwargs", args.env_kwargs)
-        except ConfigError as exc:
-            parser.error(str(exc))
     if args.check is not None:
         predictor = FallPredictor.load(args.check)
         if args.first_seed is None or args.first_seed < FIRST_SEED + predictor.training.get("episodes", 0):

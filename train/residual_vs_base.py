@@ -68,8 +68,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.arguments import count, parse_kwargs
-from viscobal_env.errors import ConfigError
+from train.arguments import KwargsAction, count
 
 
 class ConstantResidual:
@@ -410,19 +409,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("episodes", type=count(1), help="the number of episodes N")
     parser.add_argument("run_dirs", nargs="+", help="residual training runs (viscobal train's seed-S)")
     parser.add_argument(
-        "--env-kwargs", nargs="+", metavar="K=V", default=None,
+        "--env-kwargs", nargs="+", action=KwargsAction, metavar="K=V", default=None,
         help="the residual env's settings (KEY=VALUE in JSON, or JSON objects), instead of the first card's",
     )  # fmt: skip
     parser.add_argument("--figure", type=Path, default=None, help="draw the runs' learning curves into this PNG")
     parser.add_argument("--first-episode", type=count(0), default=0, help="compare on episodes K..K+N-1")
     args = parser.parse_args(argv)
-    env_kwargs = None
-    if args.env_kwargs is not None:
-        try:
-            env_kwargs = parse_kwargs("--env-kwargs", args.env_kwargs)
-        except ConfigError as exc:
-            parser.error(str(exc))
-    out = compare(args.run_dirs, args.episodes, env_kwargs, args.first_episode)
+    out = compare(args.run_dirs, args.episodes, args.env_kwargs, args.first_episode)
     if args.figure is not None:
         plot_curves(args.run_dirs, out, args.figure)
     print(json.dumps(out, indent=1))
