@@ -202,14 +202,34 @@ class ControllerPolicy:
             raise ValueError(f"observation must have shape ({OBS_SIZE},) or (n_envs, {OBS_SIZE}), got {obs.shape}")
         n = batch.shape[0]
         if len(self._controllers) != n:
-            self._controllers = [None] * n
-            self._steps = [0] * n
-            self.failures = [None] * n
+            self._serve(n)
         starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool).reshape(n)
         actions = np.empty((n, 4), dtype=np.float32)
         for i in range(n):
             actions[i] = self._act(i, batch[i], bool(starts[i]))
         return (actions[0] if single else actions), None
+
+    def act(self, observation: np.ndarray, episode_start: bool = False) -> np.ndarray:
+        """``predict`` for a single env: ``predict(observation, episode_start=[episode_start])[0]``.
+
+        The same float32 (4,) action, without ``predict``'s batch handling, for a loop that
+        asks for one action every millisecond (the residual env): 17 against 25 us a call
+        (TSID-Adm, idle machine). ``observation`` must be one observation, shape (23,).
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        if obs.shape != (OBS_SIZE,):
+            raise ValueError(f"observation must have shape ({OBS_SIZE},) (one env), got {obs.shape}")
+        if len(self._controllers) != 1:
+            self._serve(1)
+        action = np.empty(4, dtype=np.float32)
+        action[:] = self._act(0, obs, bool(episode_start))
+        return action
+
+    def _serve(self, n: int) -> None:
+        """Forget every sub-env and serve ``n`` new ones (each starts at its first observation)."""
+        self._controllers = [None] * n
+        self._steps = [0] * n
+        self.failures = [None] * n
 
     def _act(self, i: int, obs: np.ndarray, start: bool) -> np.ndarray:
         """Sub-env i's action, or all-NaN (the give-up signal) once its controller failed."""

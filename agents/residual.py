@@ -55,6 +55,12 @@ stiffness only sets TSID-Adm's K_f. A reset and first step on a new ground take 
 (``viscobal bench env``'s ``residual_env_reset``); while every new stiffness re-solved the 21
 Riccati equations they took 21-23 ms alone and 0.2-0.35 s with three trainings on the 2 cores.
 
+Each millisecond the wrapper gets the base's action from ``ControllerPolicy.act`` and steps the
+bare env with ``step_quiet``; the env's info is built once per period, for its last millisecond
+(the info of the step; the reward terms are summed from ``last_reward_terms``). Same bits as
+through ``predict`` and ``step``, and a 10 ms step takes 530-560 instead of 690-740 us
+(``viscobal bench env``'s ``residual_env_step``, idle machine).
+
 ``info["base_controller"]`` at reset records the base configuration (JSON-serialisable) and each
 step's ``info["base_action"]`` the base action of its last millisecond. If the base controller
 fails (its QP has no solution), the episode terminates there without stepping the robot:
@@ -96,11 +102,28 @@ def _check_gate(gate) -> tuple[float, float]:
     return e_on, e_full
 
 
+def _check_base_env(env) -> None:
+    """``env`` must be a bare ``VisoElasticBalanceEnv`` with raw torques, no smoothing and a 1 ms period."""
+    if not isinstance(env, VisoElasticBalanceEnv):
+        raise ConfigError(
+            "env must be a bare VisoElasticBalanceEnv (the wrapper steps it every millisecond through "
+            f"step_quiet; no Gymnasium wrappers in between), got {env!r}"
+        )
+    actions = env.actions
+    if actions.mode != "torque" or actions.smoothing != "none" or env.policy_period != 1:
+        raise ConfigError(
+            "env must take raw torques every 1 ms (action_mode 'torque', action_smoothing 'none', "
+            f"policy_period 1: the base controller's commands), got action_mode {actions.mode!r}, "
+            f"action_smoothing {actions.smoothing!r}, policy_period {env.policy_period}"
+        )
+
+
 class ResidualControllerWrapper(gym.Wrapper):
     """Adds a scaled, held and filtered residual action to a base controller's (module docstring).
 
     Args:
-        env: a ``VisoElasticBalance-v0`` env with raw torque actions and a 1 ms policy period.
+        env: a bare ``VisoElasticBalanceEnv`` (no wrappers) with raw torque actions (no
+            smoothing) and a 1 ms policy period; anything else raises ``ConfigError``.
         base_controller: {"controller", "gain_index", "estimator", "alpha"} for
             ``ControllerPolicy`` (estimator also "by-noise", see the module docstring); missing
             keys take ``DEFAULT_BASE``.
@@ -122,6 +145,7 @@ class ResidualControllerWrapper(gym.Wrapper):
         gate_com_error: tuple[float, float] | None = None,
         gate_predictor: str | None = None,
     ):
+        _check_base_env(env)
         super().__init__(env)
         config = {**DEFAULT_BASE, **mapping("base_controller", base_controller, DEFAULT_BASE)}
         if not is_real(residual_scale) or not 0.0 < residual_scale <= 1.0:
@@ -223,12 +247,13 @@ class ResidualControllerWrapper(gym.Wrapper):
         action = as_action(action)
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action must be finite (4 residual torques in [-1, 1]), got {action.tolist()}")
-        sums = dict.fromkeys(REWARD_INFO_KEYS, 0.0)
+        env = self.env  # the bare VisoElasticBalanceEnv (checked at construction)
+        alive = state = snap = fall = 0.0  # the period's sums of the reward terms (rewards.INFO_KEYS)
         total_reward = 0.0
         gate_sum = gate_peak = 0.0
         steps = 0
         for _ in range(self.policy_period):
-            base, _ = self.base.predict(self._obs, episode_start=np.array([self._first]))
+            base = self.base.act(self._obs, self._first)
             self._first = False
             residual = self._smoother.command(action, None, None)
             gate = self._gate()
@@ -237,13 +262,18 @@ class ResidualControllerWrapper(gym.Wrapper):
             steps += 1
             # a failed base controller returns all-NaN, which the env takes as its give-up signal
             total = clip_unit(base + (gate * self.residual_scale) * clip_unit(residual))
-            obs, reward, terminated, truncated, info = self.env.step(total)
+            obs, reward, terminated, truncated = env.step_quiet(total)
             self._obs = obs
             total_reward += reward
-            for key in REWARD_INFO_KEYS:
-                sums[key] += info[key]
+            r_alive, r_state, r_snap, r_fall = env.last_reward_terms()
+            alive += r_alive
+            state += r_state
+            snap += r_snap
+            fall += r_fall
             if terminated or truncated:
                 break
+        info = env.last_step_info()
+        sums = dict(zip(REWARD_INFO_KEYS, (alive, state, snap, fall), strict=True))
         self._gate_max = max(self._gate_max, gate_peak)
         if self._predictor is not None:
             self._decide(obs, info["time"], terminated or truncated)

@@ -629,3 +629,70 @@ def test_clip_unit_is_np_clip_to_the_bit():
     for x in (rng.normal(scale=2.0, size=(500, 4)), rng.normal(scale=2.0, size=(500, 4)).astype(np.float32), edges):
         expected, got = np.clip(x, -1.0, 1.0), clip_unit(x)
         assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
+
+
+def _assert_same_info(expected: dict, got: dict) -> None:
+    """Two infos hold the same keys, types and bits (nested dicts alike)."""
+    assert set(got) == set(expected), set(got) ^ set(expected)
+    for key, value in expected.items():
+        if isinstance(value, np.ndarray):
+            assert got[key].dtype == value.dtype and got[key].tobytes() == value.tobytes(), key
+        elif isinstance(value, dict):
+            _assert_same_info(value, got[key])
+        else:
+            assert type(got[key]) is type(value) and got[key] == value, (key, value, got[key])
+
+
+@pytest.mark.parametrize("give_up", [False, True])
+def test_step_quiet_is_step_without_building_the_info(give_up):
+    """step_quiet + last_step_info + last_reward_terms return step's results, types and bits."""
+    kwargs = {"noise_probability": 1.0, "push_probability": 1.0, "push_force_range": (150.0, 200.0)}
+    loud, quiet = VisoElasticBalanceEnv(**kwargs), VisoElasticBalanceEnv(**kwargs)
+    rng = np.random.default_rng(1)
+    for episode in range(2):
+        expected, _ = loud.reset(seed=episode)
+        got, _ = quiet.reset(seed=episode)
+        for t in range(6000):
+            action = np.full(4, np.nan) if give_up and t == 40 else rng.uniform(-0.3, 0.3, 4)
+            expected, reward, terminated, truncated, info = loud.step(action)
+            outcome = quiet.step_quiet(action)
+            assert outcome[0].dtype == expected.dtype and outcome[0].tobytes() == expected.tobytes()
+            assert [type(v) for v in outcome[1:]] == [float, bool, bool]
+            assert outcome[1:] == (reward, terminated, truncated)
+            assert quiet.last_reward_terms() == [info[key] for key in viscobal_env.rewards.INFO_KEYS]
+            if t % 50 == 0 or terminated or truncated:
+                _assert_same_info(info, quiet.last_step_info())
+            if terminated or truncated:
+                break
+        assert terminated and info["termination_reason"]  # each episode ends (a fall or the give-up)
+        assert (info["termination_reason"] == GIVE_UP_REASON) == give_up
+        with pytest.raises(RuntimeError, match="call reset"):
+            quiet.step_quiet(np.zeros(4))
+
+
+def test_controller_policy_act_is_predict_for_one_env():
+    """act(obs, start): predict's float32 action for one env, bit for bit, through an episode with the EKF."""
+    env = VisoElasticBalanceEnv(scenario="soft-noisy")
+    by_predict = ControllerPolicy("tsid-adm", gain_index=2, estimator="ekf")
+    by_act = ControllerPolicy("tsid-adm", gain_index=2, estimator="ekf")
+    for episode in range(2):
+        obs, _ = env.reset(seed=episode)
+        for t in range(300):
+            expected, _ = by_predict.predict(obs, episode_start=np.array([t == 0]))
+            got = by_act.act(obs, t == 0)
+            assert got.dtype == np.float32 and got.tobytes() == expected.tobytes()
+            obs, *_ = env.step(got)
+    with pytest.raises(ValueError, match=r"observation must have shape \(23,\) \(one env\), got \(2, 23\)"):
+        by_act.act(np.zeros((2, 23)))
+
+
+def test_the_residual_wrapper_takes_only_a_bare_torque_env():
+    """It steps the env through step_quiet every 1 ms: Gymnasium wrappers or other action modes are refused."""
+    from agents.residual import ResidualControllerWrapper
+
+    with pytest.raises(ValueError, match=r"env must be a bare VisoElasticBalanceEnv .*, got <TimeLimit"):
+        ResidualControllerWrapper(gym.make("VisoElasticBalance-v0"))
+    with pytest.raises(ValueError, match=r"env must take raw torques every 1 ms .* got action_mode 'torque_offset'"):
+        ResidualControllerWrapper(VisoElasticBalanceEnv(action_mode="torque_offset"))
+    with pytest.raises(ValueError, match=r"action_smoothing 'none', policy_period 2"):
+        ResidualControllerWrapper(VisoElasticBalanceEnv(policy_period=2))

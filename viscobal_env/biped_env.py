@@ -182,6 +182,7 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         self._renderer = None
         self._human_fig = None
         self._ended = True
+        self._gave_up = False  # the last step was the give-up signal
 
     @property
     def factors(self):
@@ -200,7 +201,7 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         self._ended = True  # until this reset succeeds: a rejected reset leaves no episode to step
         core = self.core
         core.reset_robot(0, self.np_random, check_options(options))
-        self._ended = False
+        self._ended = self._gave_up = False
         obs = core.obs32[0].copy()
         info = core.reset_info(0)
         if self.render_mode == "human":
@@ -209,14 +210,54 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
 
     def step(self, action):
         """Hold ``action`` for ``policy_period`` control steps of 1 ms (class docstring)."""
+        if not self._advance(action):
+            return self.core.give_up(0)
+        result = self.core.step_result(0)
+        if result[2] or result[3]:
+            self._ended = True
+        return result
+
+    def step_quiet(self, action) -> tuple[np.ndarray, float, bool, bool]:
+        """``step`` without its info: (obs, reward, terminated, truncated), the same values and types.
+
+        For a wrapper that steps this env every millisecond but reports one info per period
+        of its own (the residual env, ``agents.residual``): ``step``'s info, a dict of fresh
+        arrays, is ~40 % of a 1 ms step (step 21.6 us, step_quiet 12.9 us; idle machine).
+        ``last_step_info()`` builds the info ``step`` would have returned, and
+        ``last_reward_terms()`` gives its four reward terms.
+        """
+        if not self._advance(action):
+            return self.core.give_up(0)[:4]
+        core = self.core
+        out = core.out[0]
+        terminated, truncated = bool(out[ek.E_TERMINATED] == 1.0), bool(out[ek.E_TRUNCATED] == 1.0)
+        if terminated or truncated:
+            self._ended = True
+        return core.obs32[0].copy(), float(out[ek.E_REWARD]), terminated, truncated
+
+    def last_step_info(self) -> dict[str, Any]:
+        """The info of the last ``step_quiet`` (or ``step``), as ``step`` returns it."""
+        return (self.core.give_up(0) if self._gave_up else self.core.step_result(0))[4]
+
+    def last_reward_terms(self) -> list[float]:
+        """The last step's reward terms, in the order of ``rewards.INFO_KEYS`` (alive, state, snap, fall)."""
+        if self._gave_up:
+            return [0.0, 0.0, 0.0, -self.core.reward.fall_penalty]
+        return self.core.out[0, ek.E_R_ALIVE : ek.E_R_FALL + 1].tolist()
+
+    def _advance(self, action) -> bool:
+        """Check ``action`` and run one env step; False for the give-up signal (the episode ends unstepped).
+
+        The caller marks the episode ended if the step terminated or truncated it.
+        """
         if self._ended:
             raise RuntimeError("call reset() before step() (and after an episode ended)")
         action = as_action(action)
         core = self.core
         if not np.isfinite(action).all():
             if np.isnan(action).all():
-                self._ended = True
-                return core.give_up(0)
+                self._ended = self._gave_up = True
+                return False
             raise ValueError(
                 f"action must be finite (4 numbers in [-1, 1]; all-NaN is the give-up signal), got {action.tolist()}"
             )
@@ -224,12 +265,9 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         frame = core.work[0, ek.W_STEPS] // self.frame_skip
         core.actions[0] = action
         core.run(core.all_robots)
-        result = core.step_result(0)
-        if result[2] or result[3]:
-            self._ended = True
         if self.render_mode == "human" and core.work[0, ek.W_STEPS] // self.frame_skip > frame:
             self.render()  # after an env step that crossed a frame boundary (every frame_skip ms at period 1)
-        return result
+        return True
 
     # ---- rendering ------------------------------------------------------------------------------
     def render(self):
