@@ -197,13 +197,18 @@ def test_the_shipped_predictor_leaves_a_recovery_of_its_data_to_the_base():
     assert info["gate_decision"]["fall_predicted"] is False and info["residual_gate_max"] == 0.0
 
 
-def test_the_sensitivity_document_counts_the_predictor_decisions_of_its_episodes():
-    """docs/residual.md section 5: a flagged fall and a recovery of the predictor's data, counted as such."""
+@pytest.mark.parametrize("name", ["tsid-adm-hard", "tsid-adm-hard-9k"])
+def test_the_sensitivity_document_counts_the_predictor_decisions_of_its_episodes(name):
+    """docs/residual.md section 5: a flagged fall and a recovery of a shipped predictor's data, counted as such.
+
+    Each shipped file's recorded decisions reproduce: its first flagged fall is flagged again and
+    its first recovery (its data's) is left to the base.
+    """
     from train.residual_sensitivity import _predictor_lines, gate_signals
 
-    training = FallPredictor.load("tsid-adm-hard").training
+    training = FallPredictor.load(name).training
     seeds = [training["flagged_fall_seeds"][0], training["recovery_seeds"][0]]
-    gates = gate_signals(training["env_kwargs"], "tsid-adm-hard", seeds)
+    gates = gate_signals(training["env_kwargs"], name, seeds)
     fall, recovery = gates["episodes"]
     assert fall["fell"] and fall["decision"]["fall_predicted"]
     assert not recovery["fell"] and not recovery["decision"]["fall_predicted"]
