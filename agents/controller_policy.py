@@ -214,7 +214,9 @@ class ControllerPolicy:
 
         The same float32 (4,) action, without ``predict``'s batch handling, for a loop that
         asks for one action every millisecond (the residual env): 17 against 25 us a call
-        (TSID-Adm, idle machine). ``observation`` must be one observation, shape (23,).
+        (TSID-Adm, idle machine). ``observation`` must be one observation, shape (23,). Like a
+        change of batch size in ``predict``, calling it on a policy that served a batch of
+        several envs forgets them: every sub-env starts again at its next observation.
         """
         obs = np.asarray(observation, dtype=np.float64)
         if obs.shape != (OBS_SIZE,):

@@ -652,6 +652,8 @@ def test_step_quiet_is_step_without_building_the_info(give_up):
     for episode in range(2):
         expected, _ = loud.reset(seed=episode)
         got, _ = quiet.reset(seed=episode)
+        with pytest.raises(RuntimeError, match="need a step of this episode"):
+            quiet.last_step_info()
         for t in range(6000):
             action = np.full(4, np.nan) if give_up and t == 40 else rng.uniform(-0.3, 0.3, 4)
             expected, reward, terminated, truncated, info = loud.step(action)
@@ -682,6 +684,9 @@ def test_controller_policy_act_is_predict_for_one_env():
             got = by_act.act(obs, t == 0)
             assert got.dtype == np.float32 and got.tobytes() == expected.tobytes()
             obs, *_ = env.step(got)
+    by_act.predict(np.stack([obs, obs]))  # a batch of two: act then forgets them and starts afresh
+    fresh = ControllerPolicy("tsid-adm", gain_index=2, estimator="ekf")
+    assert by_act.act(obs).tobytes() == fresh.act(obs, True).tobytes()
     with pytest.raises(ValueError, match=r"observation must have shape \(23,\) \(one env\), got \(2, 23\)"):
         by_act.act(np.zeros((2, 23)))
 

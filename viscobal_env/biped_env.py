@@ -163,7 +163,9 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
       batched vector env (same trajectories, bit for bit); the env became its one-robot case,
       with the same trajectories as before, ``info["action_clipped"]`` a Python bool. Then
       ``filter_with_noise`` and ``coulomb_probability``, for a training distribution that covers
-      the paper's noisy conditions (the draws of existing settings are unchanged).
+      the paper's noisy conditions (the draws of existing settings are unchanged). Then
+      ``step_quiet``, ``last_step_info`` and ``last_reward_terms`` for wrappers that step the
+      env every millisecond (``step`` unchanged).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -182,7 +184,7 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         self._renderer = None
         self._human_fig = None
         self._ended = True
-        self._gave_up = False  # the last step was the give-up signal
+        self._last_step = "none"  # since the reset: "none", "step" or "give-up" (the give-up signal)
 
     @property
     def factors(self):
@@ -201,7 +203,8 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         self._ended = True  # until this reset succeeds: a rejected reset leaves no episode to step
         core = self.core
         core.reset_robot(0, self.np_random, check_options(options))
-        self._ended = self._gave_up = False
+        self._ended = False
+        self._last_step = "none"
         obs = core.obs32[0].copy()
         info = core.reset_info(0)
         if self.render_mode == "human":
@@ -236,14 +239,22 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         return core.obs32[0].copy(), float(out[ek.E_REWARD]), terminated, truncated
 
     def last_step_info(self) -> dict[str, Any]:
-        """The info of the last ``step_quiet`` (or ``step``), as ``step`` returns it."""
-        return (self.core.give_up(0) if self._gave_up else self.core.step_result(0))[4]
+        """The info of the last ``step_quiet`` (or ``step``) of this episode, as ``step`` returns it."""
+        if self._check_stepped() == "give-up":
+            return self.core.give_up(0)[4]
+        return self.core.step_result(0)[4]
 
     def last_reward_terms(self) -> list[float]:
         """The last step's reward terms, in the order of ``rewards.INFO_KEYS`` (alive, state, snap, fall)."""
-        if self._gave_up:
+        if self._check_stepped() == "give-up":
             return [0.0, 0.0, 0.0, -self.core.reward.fall_penalty]
         return self.core.out[0, ek.E_R_ALIVE : ek.E_R_FALL + 1].tolist()
+
+    def _check_stepped(self) -> str:
+        """How this episode's last step went ("step" or "give-up"); RuntimeError before its first."""
+        if self._last_step == "none":
+            raise RuntimeError("last_step_info/last_reward_terms need a step of this episode: call step_quiet() first")
+        return self._last_step
 
     def _advance(self, action) -> bool:
         """Check ``action`` and run one env step; False for the give-up signal (the episode ends unstepped).
@@ -256,7 +267,8 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         core = self.core
         if not np.isfinite(action).all():
             if np.isnan(action).all():
-                self._ended = self._gave_up = True
+                self._ended = True
+                self._last_step = "give-up"
                 return False
             raise ValueError(
                 f"action must be finite (4 numbers in [-1, 1]; all-NaN is the give-up signal), got {action.tolist()}"
@@ -265,6 +277,7 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         frame = core.work[0, ek.W_STEPS] // self.frame_skip
         core.actions[0] = action
         core.run(core.all_robots)
+        self._last_step = "step"
         if self.render_mode == "human" and core.work[0, ek.W_STEPS] // self.frame_skip > frame:
             self.render()  # after an env step that crossed a frame boundary (every frame_skip ms at period 1)
         return True
