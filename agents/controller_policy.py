@@ -213,8 +213,8 @@ class ControllerPolicy:
         """``predict`` for a single env: ``predict(observation, episode_start=[episode_start])[0]``.
 
         The same float32 (4,) action, without ``predict``'s batch handling, for a loop that
-        asks for one action every millisecond (the residual env): 17 against 25 us a call
-        (TSID-Adm, idle machine). ``observation`` must be one observation, shape (23,). Like a
+        asks for one action every millisecond (the residual env): 19 against 24 us a call
+        (TSID-Adm on a repeated observation, idle machine). ``observation`` must be one observation, shape (23,). Like a
         change of batch size in ``predict``, calling it on a policy that served a batch of
         several envs forgets them: every sub-env starts again at its next observation.
         """
@@ -223,9 +223,7 @@ class ControllerPolicy:
             raise ValueError(f"observation must have shape ({OBS_SIZE},) (one env), got {obs.shape}")
         if len(self._controllers) != 1:
             self._serve(1)
-        action = np.empty(4, dtype=np.float32)
-        action[:] = self._act(0, obs, bool(episode_start))
-        return action
+        return self._act(0, obs, bool(episode_start)).astype(np.float32)
 
     def _serve(self, n: int) -> None:
         """Forget every sub-env and serve ``n`` new ones (each starts at its first observation)."""

@@ -239,6 +239,40 @@ def bench_env_step(runs: int) -> list[float]:
     return _env_step_times(env, lambda obs, start: action, 50 * runs)
 
 
+def bench_env_step_quiet(runs: int) -> list[float]:
+    """``env_step``'s step through ``step_quiet`` (no info) on the bare ``VisoElasticBalanceEnv``.
+
+    Against ``env_step_bare`` (the same env's ``step``) it gives what building the info costs,
+    which the residual env saves in all but the last millisecond of its period.
+    """
+    return _bare_env_step_times("step_quiet", 50 * runs)
+
+
+def bench_env_step_bare(runs: int) -> list[float]:
+    """``env_step``'s step on the bare ``VisoElasticBalanceEnv`` (no Gymnasium wrappers), info included."""
+    return _bare_env_step_times("step", 50 * runs)
+
+
+def _bare_env_step_times(method: str, calls: int) -> list[float]:
+    import numpy as np
+
+    from viscobal_env.biped_env import VisoElasticBalanceEnv
+
+    env = VisoElasticBalanceEnv(stiffness_range=(1.0, 1.0))
+    step = getattr(env, method)
+    action = np.zeros(4, dtype=np.float32)
+    action[[1, 3]] = -214.5 / 1500.0  # about the static knee torque, as env_step
+    out = []
+    env.reset(seed=0)
+    while len(out) < calls:
+        t0 = time.perf_counter()
+        result = step(action)
+        out.append(time.perf_counter() - t0)
+        if result[2] or result[3]:
+            env.reset()
+    return out
+
+
 def bench_env_reset(runs: int) -> list[float]:
     """One ``VisoElasticBalance-v0`` reset with the default randomisation: a new ground (and simulator) each time."""
     import gymnasium as gym
@@ -352,6 +386,8 @@ SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
     "train": TRAIN_SUITE,
     "env": {
         "env_step": bench_env_step,
+        "env_step_bare": bench_env_step_bare,
+        "env_step_quiet": bench_env_step_quiet,
         "env_reset": bench_env_reset,
         "env_step_tsid-adm": bench_env_step_tsid_adm,
         "residual_env_step": bench_residual_env_step,

@@ -14,6 +14,7 @@ from viscobal_env import validation
 from viscobal_env.env_core import GIVE_UP_REASON, RobotBatch, TaskAttributes
 from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBSERVATION_STRUCTURE
 from viscobal_env.randomization import check_options
+from viscobal_env.rewards import INFO_KEYS as REWARD_INFO_KEYS
 
 __all__ = ["GIVE_UP_REASON", "OBSERVATION_STRUCTURE", "VisoElasticBalanceEnv", "as_action"]
 
@@ -225,30 +226,30 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
 
         For a wrapper that steps this env every millisecond but reports one info per period
         of its own (the residual env, ``agents.residual``): ``step``'s info, a dict of fresh
-        arrays, is ~40 % of a 1 ms step (step 21.6 us, step_quiet 12.9 us; idle machine).
+        arrays, is ~40 % of a 1 ms step (``viscobal bench env``: ``env_step_bare`` 22.4-22.9 us,
+        ``env_step_quiet`` 13.4-14.1 us, idle machine).
         ``last_step_info()`` builds the info ``step`` would have returned, and
         ``last_reward_terms()`` gives its four reward terms.
         """
         if not self._advance(action):
             return self.core.give_up(0)[:4]
-        core = self.core
-        out = core.out[0]
-        terminated, truncated = bool(out[ek.E_TERMINATED] == 1.0), bool(out[ek.E_TRUNCATED] == 1.0)
-        if terminated or truncated:
+        outcome = self.core.step_outcome(0)
+        if outcome[2] or outcome[3]:
             self._ended = True
-        return core.obs32[0].copy(), float(out[ek.E_REWARD]), terminated, truncated
+        return outcome
 
     def last_step_info(self) -> dict[str, Any]:
         """The info of the last ``step_quiet`` (or ``step``) of this episode, as ``step`` returns it."""
         if self._check_stepped() == "give-up":
             return self.core.give_up(0)[4]
-        return self.core.step_result(0)[4]
+        return self.core.step_info(0)
 
     def last_reward_terms(self) -> list[float]:
         """The last step's reward terms, in the order of ``rewards.INFO_KEYS`` (alive, state, snap, fall)."""
         if self._check_stepped() == "give-up":
-            return [0.0, 0.0, 0.0, -self.core.reward.fall_penalty]
-        return self.core.out[0, ek.E_R_ALIVE : ek.E_R_FALL + 1].tolist()
+            info = self.core.give_up(0)[4]
+            return [info[key] for key in REWARD_INFO_KEYS]
+        return self.core.reward_terms(0)
 
     def _check_stepped(self) -> str:
         """How this episode's last step went ("step" or "give-up"); RuntimeError before its first."""

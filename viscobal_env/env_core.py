@@ -122,7 +122,8 @@ class RobotBatch:
     next action, ``run(mask)`` steps the robots of ``mask`` (their actions must be finite) and
     ``give_up(i)`` ends an episode on the all-NaN action. The results are in ``out[i]``
     (``env_kernels.E_*``) and ``obs32[i]``; ``step_result(i)`` returns them as the single env
-    does, ``info_arrays`` as a vector env does.
+    does (``step_outcome(i)`` without the info, ``step_info(i)`` the info alone),
+    ``info_arrays`` as a vector env does.
     """
 
     def __init__(
@@ -325,8 +326,27 @@ class RobotBatch:
 
     def step_result(self, i: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """(obs, reward, terminated, truncated, info) of robot i's last ``run``, as the single env returns them."""
-        out = self.out[i]
-        r = out.tolist()
+        r = self.out[i].tolist()
+        return (*self._outcome(i, r), self._info(i, r))
+
+    def step_outcome(self, i: int) -> tuple[np.ndarray, float, bool, bool]:
+        """(obs, reward, terminated, truncated) of robot i's last ``run``: ``step_result`` without the info."""
+        return self._outcome(i, self.out[i].tolist())
+
+    def step_info(self, i: int) -> dict[str, Any]:
+        """The info of robot i's last ``run``, ``step_result``'s."""
+        return self._info(i, self.out[i].tolist())
+
+    def reward_terms(self, i: int) -> list[float]:
+        """Robot i's reward terms of its last ``run``, in the order of ``rewards.INFO_KEYS``."""
+        return self.out[i, ek.E_R_ALIVE : ek.E_R_FALL + 1].tolist()
+
+    def _outcome(self, i: int, r: list[float]) -> tuple[np.ndarray, float, bool, bool]:
+        """(obs, reward, terminated, truncated) from ``r`` = ``out[i].tolist()``."""
+        return self.obs32[i].copy(), r[ek.E_REWARD], r[ek.E_TERMINATED] == 1.0, r[ek.E_TRUNCATED] == 1.0
+
+    def _info(self, i: int, r: list[float]) -> dict[str, Any]:
+        """The step info of robot i from ``r`` = ``out[i].tolist()`` and ``work[i]``."""
         terminated = r[ek.E_TERMINATED] == 1.0
         ok = r[ek.E_STATUS] == k.STATUS_OK
         state_cost, snap_cost = self.costs(i)
@@ -344,7 +364,7 @@ class RobotBatch:
             episode_snap_cost=snap_cost,
             episode_steps=int(self.work[i, ek.W_STEPS]),
         )
-        return self.obs32[i].copy(), r[ek.E_REWARD], terminated, r[ek.E_TRUNCATED] == 1.0, info
+        return info
 
     def give_up(self, i: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """End robot i's episode on the policy's give-up signal (an all-NaN action).
