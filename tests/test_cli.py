@@ -50,6 +50,41 @@ def test_bench_prints_json_lines():
         assert set(row) == {"name", "median_us", "p90_us", "runs"} and row["median_us"] > 0
 
 
+def test_the_train_suite_times_its_lines_in_turns_and_reports_the_hopper_ratio(monkeypatch):
+    """The compared lines share each slow spell of the machine: one rollout each per round."""
+    import io
+
+    from viscobal import bench, bench_train
+
+    order, closed = [], []
+
+    class FakeModel:
+        def __init__(self, name):
+            self.name = name
+            self.env = self
+
+        def close(self):
+            closed.append(self.name)
+
+    per_step = {"floor": 1e-5, "ours": 2e-5, "hopper": 6.2e-5}
+    monkeypatch.setattr(bench_train, "_ppo", lambda make: FakeModel(make()))
+    monkeypatch.setattr(bench_train, "_null_vec_env", lambda: "floor")
+    monkeypatch.setattr(bench_train, "_viscobal_vec_env", lambda: "ours")
+    monkeypatch.setattr(bench_train, "_hopper_vec_env", lambda: "hopper")
+    monkeypatch.setattr(bench_train, "_rollout_time", lambda m: order.append(m.name) or per_step[m.name])
+    monkeypatch.setitem(bench.SUITES, "train", {"ppo_rollouts": bench_train.bench_ppo_rollouts})
+    stream = io.StringIO()
+    rows = run_suite("train", runs=18, as_json=True, stream=stream)
+    assert order == ["floor", "ours", "hopper"] * 3
+    assert [row["name"] for row in rows] == [
+        "ppo_policy_overhead_step_n8", "ppo_rollout_step_n8", "hopper_ppo_rollout_step_n8",
+    ]  # fmt: skip
+    assert [json.loads(line) for line in stream.getvalue().splitlines()] == rows
+    assert rows[1]["median_us"] == 20.0 and rows[1]["runs"] == 3
+    assert rows[2]["x_ours"] == 3.1 and "x_ours" not in rows[1]
+    assert sorted(closed) == ["floor", "hopper", "ours"]
+
+
 def test_second_process_loads_kernels_from_the_numba_cache():
     script = (
         "from viscobal_env import kernels as k\n"

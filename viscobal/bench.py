@@ -375,7 +375,9 @@ def bench_hopper_v5_step(runs: int) -> list[float]:
     return _env_step_times(env, lambda obs, start: action, 50 * runs)
 
 
-SUITES: dict[str, dict[str, Callable[[int], list[float]]]] = {
+#: suite -> benchmark -> function of the run count returning per-run seconds, (seconds, extra
+#: fields), or a dict of such results by line name for lines measured together (the train suite)
+SUITES: dict[str, dict[str, Callable[[int], list[float] | tuple | dict]]] = {
     "sim": {
         "sim_control_step": bench_sim_control_step,
         "model_terms": bench_model_terms,
@@ -409,25 +411,32 @@ def run_suite(suite: str, runs: int = 60, as_json: bool = False, stream=None) ->
     results = []
     for name, fn in suites[suite].items():
         result = fn(runs)
-        extra = {}
-        if isinstance(result, tuple):  # (times, extra fields of this benchmark)
-            result, extra = result
-        times = np.asarray(result) * 1e6
-        row = {
-            "name": name,
-            "median_us": round(float(np.median(times)), 3),
-            "p90_us": round(float(np.percentile(times, 90)), 3),
-            "runs": int(times.size),
-            **extra,
-        }
-        results.append(row)
-        if as_json:
-            print(json.dumps(row), file=stream, flush=True)
-        else:
-            print(
-                f"{name:<24} median {row['median_us']:>14.3f} us   p90 {row['p90_us']:>14.3f} us   runs {row['runs']}"
-                + "".join(f"   {key} {value}" for key, value in extra.items()),
-                file=stream,
-                flush=True,
-            )
+        lines = result if isinstance(result, dict) else {name: result}  # a dict: several lines measured together
+        for line, times in lines.items():
+            results.append(_report(line, times, as_json, stream))
     return results
+
+
+def _report(name: str, result, as_json: bool, stream) -> dict:
+    """One benchmark's row from its per-run seconds (or ``(seconds, extra fields)``), printed to ``stream``."""
+    extra = {}
+    if isinstance(result, tuple):  # (times, extra fields of this benchmark)
+        result, extra = result
+    times = np.asarray(result) * 1e6
+    row = {
+        "name": name,
+        "median_us": round(float(np.median(times)), 3),
+        "p90_us": round(float(np.percentile(times, 90)), 3),
+        "runs": int(times.size),
+        **extra,
+    }
+    if as_json:
+        print(json.dumps(row), file=stream, flush=True)
+    else:
+        print(
+            f"{name:<24} median {row['median_us']:>14.3f} us   p90 {row['p90_us']:>14.3f} us   runs {row['runs']}"
+            + "".join(f"   {key} {value}" for key, value in extra.items()),
+            file=stream,
+            flush=True,
+        )
+    return row

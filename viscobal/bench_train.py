@@ -9,13 +9,21 @@ batched env as ``viscobal train`` does (``SB3VecEnv`` with ``step_info="ends"`` 
 ``VecMonitor``), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
 times ``model.collect_rollouts`` over one rollout (8 x 256 env steps, policy forward included,
 no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one rollout (collection plus
-the PPO update). Each run is one rollout, divided by its env steps; the model is warmed up by
-one ``learn`` first. ``ppo_policy_overhead_step_n8`` is the floor both share: the same
-rollout collection on an env that costs nothing (a fixed observation, never done).
+the PPO update). Each run is one rollout, divided by its env steps; every model is warmed up by
+one ``learn`` first. ``ppo_policy_overhead_step_n8`` is the floor all share: the same rollout
+collection on an env that costs nothing (a fixed observation, never done).
+
+The lines that are compared are measured **interleaved**: the three rollout lines' models are
+built first and then take turns, one rollout each per round (floor, ours, Hopper, floor, ...),
+and likewise the two learn lines, so that a slow spell of the machine (the floor has been seen
+to move between 75 and 125 us per step from one run to the next) falls on all of them alike
+instead of on whichever line happened to run then. Each Hopper line carries ``x_ours``, its
+median over our line's: the ratio the issue's acceptance asks about.
 """
 
 from __future__ import annotations
 
+import statistics
 import time
 from collections.abc import Callable
 
@@ -114,63 +122,66 @@ def _ppo(make_vec_env: Callable):
     return model
 
 
-def _rollout_times(make_vec_env: Callable, runs: int) -> list[float]:
+def _interleaved(makers: dict[str, Callable], time_one: Callable, rounds: int) -> dict[str, list[float]]:
+    """Per name, ``rounds`` timings of ``time_one(model)`` on PPO over ``makers[name]()``, taken in turns."""
+    models = {name: _ppo(make) for name, make in makers.items()}
+    out: dict[str, list[float]] = {name: [] for name in makers}
+    for _ in range(rounds):
+        for name, model in models.items():
+            out[name].append(time_one(model))
+    for model in models.values():
+        model.env.close()
+    return out
+
+
+def _rollout_time(model) -> float:
+    """Seconds per env step of one ``collect_rollouts`` of ``model`` (no update)."""
     from stable_baselines3.common.callbacks import CallbackList
 
-    model = _ppo(make_vec_env)
     callback = CallbackList([])
     callback.init_callback(model)
+    t0 = time.perf_counter()
+    model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=model.n_steps)
+    return (time.perf_counter() - t0) / (model.n_steps * N_ENVS)
+
+
+def _learn_time(model) -> float:
+    """Seconds per env step of one whole ``learn`` of one rollout of ``model`` (collection and update)."""
     steps = model.n_steps * N_ENVS
-    out = []
-    for _ in range(max(3, runs // 6)):
-        t0 = time.perf_counter()
-        model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=model.n_steps)
-        out.append((time.perf_counter() - t0) / steps)
-    model.env.close()
-    return out
+    t0 = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    return (time.perf_counter() - t0) / steps
 
 
-def _learn_times(make_vec_env: Callable, runs: int) -> list[float]:
-    model = _ppo(make_vec_env)
-    steps = model.n_steps * N_ENVS
-    out = []
-    for _ in range(max(3, runs // 20)):
-        t0 = time.perf_counter()
-        model.learn(steps, reset_num_timesteps=False)
-        out.append((time.perf_counter() - t0) / steps)
-    model.env.close()
-    return out
+def bench_ppo_rollouts(runs: int) -> dict:
+    """PPO rollout collection per env step on the free env, ``VisoElasticBalance-v0`` and Hopper-v5, interleaved.
+
+    The Hopper-v5 line needs the bench extra (MuJoCo); without it this raises ConfigError.
+    """
+    makers = {
+        "ppo_policy_overhead_step_n8": _null_vec_env,
+        "ppo_rollout_step_n8": _viscobal_vec_env,
+        "hopper_ppo_rollout_step_n8": _hopper_vec_env,
+    }
+    times = _interleaved(makers, _rollout_time, max(3, runs // 6))
+    return _with_ratio(times, "hopper_ppo_rollout_step_n8", "ppo_rollout_step_n8")
 
 
-def bench_ppo_rollout_step_n8(runs: int) -> list[float]:
-    """PPO rollout collection on ``VisoElasticBalance-v0``, per env step (shipped settings, 8 envs)."""
-    return _rollout_times(_viscobal_vec_env, runs)
+def bench_ppo_learns(runs: int) -> dict:
+    """A whole PPO ``learn`` of one rollout per env step on ``VisoElasticBalance-v0`` and Hopper-v5, interleaved."""
+    makers = {"ppo_learn_step_n8": _viscobal_vec_env, "hopper_ppo_learn_step_n8": _hopper_vec_env}
+    times = _interleaved(makers, _learn_time, max(3, runs // 20))
+    return _with_ratio(times, "hopper_ppo_learn_step_n8", "ppo_learn_step_n8")
 
 
-def bench_ppo_learn_step_n8(runs: int) -> list[float]:
-    """A whole PPO ``learn`` of one rollout on ``VisoElasticBalance-v0``, per env step."""
-    return _learn_times(_viscobal_vec_env, runs)
+def _with_ratio(times: dict[str, list[float]], hopper: str, ours: str) -> dict:
+    """``times`` with the Hopper line's extra field ``x_ours``: its median over our line's median."""
+    ratio = statistics.median(times[hopper]) / statistics.median(times[ours])
+    return {**times, hopper: (times[hopper], {"x_ours": round(ratio, 3)})}
 
 
-def bench_hopper_ppo_rollout_step_n8(runs: int) -> list[float]:
-    """The same PPO rollout collection on Gymnasium's Hopper-v5, per env step (needs the bench extra)."""
-    return _rollout_times(_hopper_vec_env, runs)
-
-
-def bench_hopper_ppo_learn_step_n8(runs: int) -> list[float]:
-    """The same whole PPO ``learn`` on Hopper-v5, per env step (needs the bench extra)."""
-    return _learn_times(_hopper_vec_env, runs)
-
-
-def bench_ppo_policy_overhead_step_n8(runs: int) -> list[float]:
-    """The same PPO rollout collection on an env that costs nothing: SB3's own cost per env step."""
-    return _rollout_times(_null_vec_env, runs)
-
-
-TRAIN_SUITE: dict[str, Callable[[int], list[float]]] = {
-    "ppo_policy_overhead_step_n8": bench_ppo_policy_overhead_step_n8,
-    "ppo_rollout_step_n8": bench_ppo_rollout_step_n8,
-    "ppo_learn_step_n8": bench_ppo_learn_step_n8,
-    "hopper_ppo_rollout_step_n8": bench_hopper_ppo_rollout_step_n8,
-    "hopper_ppo_learn_step_n8": bench_hopper_ppo_learn_step_n8,
+#: Each entry gives several lines, measured together (module docstring); their names are its keys.
+TRAIN_SUITE: dict[str, Callable[[int], dict]] = {
+    "ppo_rollouts": bench_ppo_rollouts,
+    "ppo_learns": bench_ppo_learns,
 }
