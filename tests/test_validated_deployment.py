@@ -1,0 +1,103 @@
+"""``train.validated_deployment``: the rule on made-up evaluations, and a tiny residual run through it."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import viscobal_env
+from viscobal.cli import main
+
+torch.set_num_threads(1)
+
+from agents.loader import load_agent  # noqa: E402  (after the thread setting)
+from train import validated_deployment as vd  # noqa: E402
+
+
+def _episode(seed, ret, fell=False, state=0.002, snap=50.0):
+    return {"seed": seed, "return": ret, "length": 600, "terminated": fell, "state_cost_m": state,
+            "snap_cost_m_s4": snap, "residual_gate_max": 0.0, "gate_decision": None}  # fmt: skip
+
+
+def _base(n=8):
+    # episodes 0, 1 stand, the rest fall
+    return [_episode(k, 1000.0 + k, fell=k >= 2) for k in range(n)]
+
+
+def _shifted(base, deltas, **changes):
+    out = [dict(e, **{"return": e["return"] + d}) for e, d in zip(base, deltas, strict=True)]
+    for k, change in changes.items():
+        out[int(k[1:])].update(change)
+    return out
+
+
+def test_judge_accepts_only_a_sure_improvement_that_adds_no_fall_and_raises_no_cost():
+    base = _base()
+    better = _shifted(base, [5.0] * 8)
+    assert vd.judge(base, better)["accepted"]
+    assert vd.judge(base, better)["return_difference"]["low"] > 0
+    assert not vd.judge(base, base)["accepted"]  # the base itself: no improvement to be sure of
+    mixed = _shifted(base, [5.0, -4.0, 6.0, -5.0, 4.0, -6.0, 5.0, -5.0])
+    assert not vd.judge(base, mixed)["accepted"]  # interval straddles 0
+    fell = _shifted(base, [50.0] * 8, e1={"terminated": True})
+    assert vd.judge(base, fell)["falls_where_base_stood"] == 1 and not vd.judge(base, fell)["accepted"]
+    snap = _shifted(base, [50.0] * 8, e0={"snap_cost_m_s4": 50.5})
+    assert vd.judge(base, snap)["higher_cost_where_both_stood"] == 1 and not vd.judge(base, snap)["accepted"]
+
+
+def test_the_deployed_policy_is_the_last_accepted_checkpoint_and_the_base_until_one_is():
+    base = _base(8)  # validation: episodes 0-3, test: 4-7
+    rows = [
+        {"timesteps": 0, "episodes": base},  # the untrained residual: the base exactly, refused
+        {"timesteps": 10, "episodes": _shifted(base, [-3.0, 2.0, 1.0, 0.0, 9.0, 9.0, 9.0, 9.0])},  # refused
+        {"timesteps": 20, "episodes": _shifted(base, [4.0, 5.0, 6.0, 5.0, -1.0, 2.0, 2.0, 2.0])},  # accepted
+        {"timesteps": 30, "episodes": _shifted(base, [-9.0, 1.0, 1.0, 1.0, -50.0, -50.0, 1.0, 1.0])},  # refused
+    ]
+    out = vd.deployment(rows, base, validation_episodes=4)
+    assert [e["validation"]["accepted"] for e in out["evaluations"]] == [False, False, True, False]
+    assert [e["deployed_timesteps"] for e in out["evaluations"]] == [None, None, 20, 20]
+    assert out["finally_deployed_timesteps"] == 20 and out["base_test"]["mean_reward"] == pytest.approx(1005.5)
+    deployed = [e["deployed_test"] for e in out["evaluations"]]
+    assert [d["mean_reward"] - 1005.5 for d in deployed] == pytest.approx([0.0, 0.0, 1.25, 1.25])
+    assert deployed[3]["episodes_with_lower_return"] == 1  # the accepted checkpoint's one worse test episode
+    assert out["deployed_never_below_base"] and not out["deployed_never_below_base_episode_by_episode"]
+    assert not out["candidate_never_below_base"]  # the latest checkpoint at 30 is below on the test episodes
+    with pytest.raises(ValueError, match=r"validation_episodes must be in \[1, 7\] .*got 8"):
+        vd.deployment(rows, base, validation_episodes=8)
+    with pytest.raises(ValueError, match="other episodes than the base's"):
+        vd.deployment([{"timesteps": 0, "episodes": base[::-1]}], base, validation_episodes=4)
+
+
+def test_a_tiny_residual_run_through_the_rule_and_an_exported_checkpoint_that_loads(tmp_path, capsys):
+    warm_start = 'callback=[{"train.callbacks.ResidualWarmStart": {"critic_only_steps": 1024}}]'
+    assert main([
+        "train", "residual-ppo", "--timesteps", "1024", "--out", str(tmp_path), "--n-envs", "2",
+        "--params", "n_steps=512", "batch_size=256", "n_epochs=1", warm_start,
+        "--env-kwargs", "max_episode_steps=30", "--eval-freq", "1024", "--checkpoint-freq", "1024",
+        "--eval-episodes", "4", "--no-progress-bar",
+    ]) == 0  # fmt: skip
+    run_dir = tmp_path / "residual-ppo" / "seed-0"
+    out = vd.analyse([run_dir], validation_episodes=2)[str(run_dir)]
+    # actor frozen throughout: every evaluation is the base's, no candidate can be sure to improve on it
+    assert [e["validation"]["accepted"] for e in out["evaluations"]] == [False, False]
+    assert out["finally_deployed_timesteps"] is None and out["deployed_never_below_base_episode_by_episode"]
+    assert vd.export({str(run_dir): out}, tmp_path / "deployed") == []
+    assert "no checkpoint was accepted" in capsys.readouterr().out
+
+    as_if = {str(run_dir): {**out, "finally_deployed_timesteps": 1024}}
+    (target,) = vd.export(as_if, tmp_path / "deployed")
+    card = json.loads((target / "card.json").read_text())
+    assert (
+        card["validated_deployment"]["checkpoint_timesteps"] == 1024 and card["env_id"] == viscobal_env.RESIDUAL_ENV_ID
+    )
+    obs, _ = gym.make(viscobal_env.RESIDUAL_ENV_ID, max_episode_steps=30).reset(seed=3)
+    checkpoint = load_agent(run_dir / "checkpoints" / "model_1024_steps.zip")
+    np.testing.assert_array_equal(load_agent(target).predict(obs)[0], checkpoint.predict(obs)[0])
+    with pytest.raises(FileNotFoundError, match="--checkpoint-freq equal to --eval-freq"):
+        vd.export({str(run_dir): {**out, "finally_deployed_timesteps": 512}}, tmp_path / "none")
+
+    groups = vd.write_curves({str(run_dir): out}, tmp_path / "curves")
+    rows = [json.loads(line) for line in (groups["deployed"][0] / "eval.jsonl").read_text().splitlines()]
+    assert [r["timesteps"] for r in rows] == [0, 1024] and rows[0]["mean_reward"] == out["base_test"]["mean_reward"]

@@ -1,0 +1,296 @@
+"""Which checkpoint of a residual run to deploy so that it does no worse than its base: a validation rule.
+
+    python -m train.validated_deployment RUN_DIR ... [--validation-episodes V] [--curves-dir DIR]
+        [--figure PNG] [--export DIR]
+
+PPO does not promise that a policy it passes through is better than the one it started from;
+along training a residual's evaluation can dip below its base controller (``agents/trials``).
+This module asks the question deployment asks instead: given the run's evaluations
+(``eval.jsonl``: the per-episode outcomes of each checkpoint on the run's fixed evaluation
+episodes, ``train.callbacks``), which policy would a cautious user put on the robot at each
+point of training, and is *that* ever worse than the base?
+
+The evaluation episodes are split: the first V (default: half) **validate**, the rest **test**.
+At evaluation k the checkpoint of that evaluation (the candidate) is **accepted** if, on the
+validation episodes, against the base alone on the same episodes (``residual_vs_base``'s
+zero residual, in the run's evaluation env):
+
+1. it falls in no episode where the base stood;
+2. where both stood, neither its state nor its snap cost is higher than the base's, in any episode;
+3. its return is higher on average with confidence: the lower end of the paired 95 % bootstrap
+   interval of the per-episode return difference (``residual_vs_base.paired_interval``) is > 0.
+
+The **deployed** policy after evaluation k is the last accepted candidate up to k, and the base
+controller alone (a zero residual) until one is. This is a one-sided version of
+high-confidence policy improvement (Thomas et al., 2015, "High Confidence Policy Improvement"):
+a policy replaces the base only on held-out evidence that it improves on it. Accepting the
+*last* accepted candidate, not the best one, keeps the rule free of a search over checkpoints on
+the validation episodes (each acceptance is one test of one candidate; no correction for the
+repeated tests over training is made: the test episodes are there to show what that costs).
+
+The test episodes report, per evaluation, the deployed policy and the candidate against the base
+alone on them: fall rate, mean return, the episodes with a lower return or a fall where the base
+stood, and the paired return interval. ``deployed_never_below_base`` holds if no evaluation of the
+deployed policy has a higher fall rate or a lower mean return than the base's on the test
+episodes; ``..._episode_by_episode`` if no test episode of it falls where the base stood or
+returns less than the base. ``--curves-dir`` writes both curves as ``eval.jsonl`` files
+(``DIR/deployed/<run>/``, ``DIR/candidate/<run>/``; test episodes only) for
+``eval.learning_curves``; ``--figure`` draws them with the base on the test episodes as the
+reference; ``--export`` copies each run's finally deployed checkpoint (model, VecNormalize
+statistics and the run's card, with the rule's record added) into ``DIR/<run>/``, loadable by
+``agents.loader.load_agent``. The checkpoints of the evaluations must exist
+(``viscobal train --checkpoint-freq`` equal to ``--eval-freq``) for ``--export``; the analysis
+needs only ``eval.jsonl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from train.arguments import count
+
+#: The rule's confidence: the lower end of the paired bootstrap interval (95 %, two-sided) must be > 0.
+RULE = (
+    "accept the checkpoint of an evaluation iff on the validation episodes it falls nowhere the base stood, "
+    "raises neither cost in any episode both stood, and its paired 95 % bootstrap return interval lies above 0; "
+    "deploy the last accepted checkpoint, the base alone until one is"
+)
+
+
+def _stood(episode: dict) -> bool:
+    return not episode["terminated"]
+
+
+def judge(base: list[dict], candidate: list[dict]) -> dict:
+    """The rule's three checks of ``candidate`` against ``base`` on the same episodes, and the verdict."""
+    from train.residual_vs_base import paired_interval
+
+    pairs = list(zip(base, candidate, strict=True))
+    both = [(b, c) for b, c in pairs if _stood(b) and _stood(c)]
+    out = {
+        "falls_where_base_stood": sum(_stood(b) and not _stood(c) for b, c in pairs),
+        "higher_cost_where_both_stood": sum(
+            c["state_cost_m"] > b["state_cost_m"] or c["snap_cost_m_s4"] > b["snap_cost_m_s4"] for b, c in both
+        ),
+        "return_difference": paired_interval([c["return"] - b["return"] for b, c in pairs]),
+    }
+    low = out["return_difference"]["low"]
+    out["accepted"] = bool(
+        out["falls_where_base_stood"] == 0 and out["higher_cost_where_both_stood"] == 0 and low is not None and low > 0
+    )
+    return out
+
+
+def against_base(base: list[dict], episodes: list[dict]) -> dict:
+    """``episodes`` against ``base`` (the same episodes): means, per-episode counts and the paired return interval."""
+    from train.callbacks import summarize
+    from train.residual_vs_base import paired_interval
+
+    pairs = list(zip(base, episodes, strict=True))
+    return {
+        **summarize(episodes),
+        "falls_where_base_stood": sum(_stood(b) and not _stood(e) for b, e in pairs),
+        "episodes_with_lower_return": sum(e["return"] < b["return"] for b, e in pairs),
+        "return_difference": paired_interval([e["return"] - b["return"] for b, e in pairs]),
+    }
+
+
+def deployment(rows: list[dict], base: list[dict], validation_episodes: int) -> dict:
+    """The rule along one run: ``rows`` its ``eval.jsonl`` rows, ``base`` the base's episodes (same seeds).
+
+    Returns the base on the test episodes (``base_test``: an eval.jsonl-like summary) and one
+    entry per evaluation: its timesteps, the candidate's validation verdict (``judge``), the
+    deployed checkpoint's timesteps (None: the base alone) and both policies on the test episodes.
+    """
+    from train.callbacks import summarize
+
+    n = len(base)
+    if not 1 <= validation_episodes < n:
+        raise ValueError(
+            f"validation_episodes must be in [1, {n - 1}] (the run has {n} evaluation episodes), "
+            f"got {validation_episodes}"
+        )
+    seeds = [e["seed"] for e in base]
+    val, test = slice(0, validation_episodes), slice(validation_episodes, n)
+    evaluations, deployed = [], None
+    for row in rows:
+        episodes = row["episodes"]
+        if [e["seed"] for e in episodes] != seeds:
+            raise ValueError(f"the evaluation at {row['timesteps']} steps ran other episodes than the base's")
+        verdict = judge(base[val], episodes[val])
+        if verdict["accepted"]:
+            deployed = row
+        deployed_test = base[test] if deployed is None else deployed["episodes"][test]
+        evaluations.append(
+            {
+                "timesteps": row["timesteps"],
+                "validation": verdict,
+                "deployed_timesteps": None if deployed is None else deployed["timesteps"],
+                "deployed_test": against_base(base[test], deployed_test),
+                "candidate_test": against_base(base[test], episodes[test]),
+            }
+        )
+    base_test = summarize(base[test])
+    deployed_tests = [e["deployed_test"] for e in evaluations]
+    return {
+        "validation_episodes": validation_episodes,
+        "test_episodes": n - validation_episodes,
+        "base_test": base_test,
+        "evaluations": evaluations,
+        "deployed_never_below_base": all(
+            d["fall_rate"] <= base_test["fall_rate"] and d["mean_reward"] >= base_test["mean_reward"]
+            for d in deployed_tests
+        ),
+        "deployed_never_below_base_episode_by_episode": all(
+            d["falls_where_base_stood"] == 0 and d["episodes_with_lower_return"] == 0 for d in deployed_tests
+        ),
+        "candidate_never_below_base": all(
+            e["candidate_test"]["fall_rate"] <= base_test["fall_rate"]
+            and e["candidate_test"]["mean_reward"] >= base_test["mean_reward"]
+            for e in evaluations
+        ),
+        "finally_deployed_timesteps": evaluations[-1]["deployed_timesteps"],
+    }
+
+
+def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None) -> dict:
+    """``deployment`` for every run (its ``eval.jsonl`` and ``card.json``), the base run once per evaluation env."""
+    import gymnasium as gym
+
+    import viscobal_env  # noqa: F401  (registers the env ids)
+    from train.callbacks import run_episodes
+    from train.residual_vs_base import ZeroResidual
+
+    out, bases = {}, {}
+    for run_dir in run_dirs:
+        rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines() if line.strip()]
+        card = json.loads((Path(run_dir) / "card.json").read_text())
+        env_kwargs = card.get("eval", {}).get("env_kwargs", card["env_kwargs"])  # the env its curve was evaluated in
+        seeds = tuple(e["seed"] for e in rows[0]["episodes"])
+        key = (card["env_id"], json.dumps(env_kwargs, sort_keys=True), seeds)
+        if key not in bases:
+            bases[key] = run_episodes(ZeroResidual(), gym.make(card["env_id"], **env_kwargs), seeds)
+        v = len(seeds) // 2 if validation_episodes is None else validation_episodes
+        out[str(run_dir)] = deployment(rows, bases[key], v)
+    return out
+
+
+def _run_name(run_dir: str | Path) -> str:
+    return Path(run_dir).name
+
+
+def write_curves(out: dict, curves_dir: str | Path) -> dict[str, list[Path]]:
+    """``eval.jsonl`` files of the deployed and candidate curves on the test episodes (module docstring)."""
+    groups: dict[str, list[Path]] = {"deployed": [], "candidate": []}
+    for run_dir, result in out.items():
+        for group in groups:
+            d = Path(curves_dir) / group / _run_name(run_dir)
+            d.mkdir(parents=True, exist_ok=True)
+            rows = [{"timesteps": e["timesteps"], **e[f"{group}_test"]} for e in result["evaluations"]]
+            (d / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+            groups[group].append(d)
+    return groups
+
+
+def export(out: dict, export_dir: str | Path) -> list[Path]:
+    """Copy each run's finally deployed checkpoint, its statistics and the annotated card (module docstring)."""
+    written = []
+    for run_dir, result in out.items():
+        steps = result["finally_deployed_timesteps"]
+        if steps is None:
+            print(f"{run_dir}: no checkpoint was accepted; the deployed policy is the base alone (nothing exported)")
+            continue
+        source = Path(run_dir) / "checkpoints"
+        model, stats = source / f"model_{steps}_steps.zip", source / f"model_vecnormalize_{steps}_steps.pkl"
+        if not model.is_file():
+            raise FileNotFoundError(
+                f"{str(model)!r} does not exist: --export needs a checkpoint at every evaluation "
+                "(viscobal train --checkpoint-freq equal to --eval-freq)"
+            )
+        target = Path(export_dir) / _run_name(run_dir)
+        target.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(model, target / "model.zip")
+        if stats.is_file():
+            shutil.copyfile(stats, target / "vecnormalize.pkl")
+        card = json.loads((Path(run_dir) / "card.json").read_text())
+        card["validated_deployment"] = {
+            "rule": RULE,
+            "source_run": str(run_dir),
+            "checkpoint_timesteps": steps,
+            "validation_episodes": result["validation_episodes"],
+            "test_episodes": result["test_episodes"],
+            "command": "python -m train.validated_deployment " + " ".join(sys.argv[1:]),
+        }
+        (target / "card.json").write_text(json.dumps(card, indent=1) + "\n")
+        written.append(target)
+    return written
+
+
+def _print(out: dict) -> None:
+    for run_dir, result in out.items():
+        base = result["base_test"]
+        print(
+            f"{run_dir}: validate on {result['validation_episodes']}, test on {result['test_episodes']} episodes; "
+            f"the base on the test episodes: return {base['mean_reward']:.1f}, falls {base['fall_rate']:.0%}"
+        )
+        for e in result["evaluations"]:
+            v, d, c = e["validation"], e["deployed_test"], e["candidate_test"]
+            print(
+                f"  {e['timesteps']:>8}: candidate {'accepted' if v['accepted'] else 'refused '} "
+                f"(validation: return diff low {v['return_difference']['low']:+.2f}, "
+                f"{v['falls_where_base_stood']} falls added, {v['higher_cost_where_both_stood']} costs raised); "
+                f"deployed {d['mean_reward'] - base['mean_reward']:+.1f} ({d['episodes_with_lower_return']} lower, "
+                f"{d['falls_where_base_stood']} falls added), candidate {c['mean_reward'] - base['mean_reward']:+.1f} "
+                f"({c['episodes_with_lower_return']} lower, {c['falls_where_base_stood']} falls added)"
+            )
+        print(
+            f"  deployed never below the base on the test episodes: {result['deployed_never_below_base']} "
+            f"(episode by episode: {result['deployed_never_below_base_episode_by_episode']}); "
+            f"the candidates: {result['candidate_never_below_base']}"
+        )
+
+
+def main(argv: list[str]) -> int:
+    """The command of the module docstring; prints the analysis and writes what the options ask for."""
+    parser = argparse.ArgumentParser(prog="python -m train.validated_deployment", description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", nargs="+", help="residual training runs (viscobal train's seed-S)")
+    parser.add_argument(
+        "--validation-episodes", type=count(1), default=None,
+        help="the first V evaluation episodes validate, the rest test (default: half)",
+    )  # fmt: skip
+    parser.add_argument("--json", type=Path, default=None, help="write the whole analysis to this JSON file")
+    parser.add_argument("--curves-dir", type=Path, default=None, help="write the two curves' eval.jsonl files here")
+    parser.add_argument("--figure", type=Path, default=None, help="draw the two curves into this PNG")
+    parser.add_argument("--export", type=Path, default=None, help="copy each run's finally deployed checkpoint here")
+    args = parser.parse_args(argv)
+    out = analyse(args.run_dirs, args.validation_episodes)
+    _print(out)
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+    if args.figure is not None or args.curves_dir is not None:
+        import tempfile
+
+        from eval.learning_curves import plot_learning_curves
+
+        curves_dir = args.curves_dir or Path(tempfile.mkdtemp(prefix="validated-deployment-"))
+        groups = write_curves(out, curves_dir)
+        if args.figure is not None:
+            first = next(iter(out.values()))
+            plot_learning_curves(
+                {"deployed (validated)": groups["deployed"], "latest checkpoint": groups["candidate"]},
+                args.figure,
+                title=f"residual agents on {first['test_episodes']} test episodes: "
+                "the validated deployment and the latest checkpoint",
+                reference=first["base_test"],
+            )
+    if args.export is not None:
+        export(out, args.export)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
