@@ -47,6 +47,15 @@ def test_judge_accepts_only_a_sure_improvement_that_adds_no_fall_and_raises_no_c
     assert vd.judge(base, snap)["higher_cost_where_both_stood"] == 1 and not vd.judge(base, snap)["accepted"]
 
 
+def test_a_stricter_alpha_asks_for_more_evidence():
+    base = _base()
+    marginal = _shifted(base, [3.0, 3.0, 3.0, 3.0, -1.0, 0.0, 0.0, 0.0])
+    assert vd.judge(base, marginal)["accepted"]
+    assert not vd.judge(base, marginal, alpha=0.05 / 20)["accepted"]  # Bonferroni over 20 evaluations
+    low_95 = vd.judge(base, marginal)["return_difference"]["low"]
+    assert vd.judge(base, marginal, alpha=0.05 / 20)["return_difference"]["low"] < low_95
+
+
 def test_the_deployed_policy_is_the_last_accepted_checkpoint_and_the_base_until_one_is():
     base = _base(8)  # validation: episodes 0-3, test: 4-7
     rows = [

@@ -205,14 +205,17 @@ def _count(whys: list[list[str]], reason: str) -> int:
 BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 10_000, 0
 
 
-def paired_interval(differences) -> dict:
-    """Mean of per-episode differences and its 95 % percentile bootstrap interval (None if empty)."""
+def paired_interval(differences, alpha: float = 0.05) -> dict:
+    """Mean of per-episode differences and its 1 - ``alpha`` (two-sided) percentile bootstrap interval.
+
+    The bounds are the alpha / 2 and 1 - alpha / 2 quantiles of the resampled means (None if empty).
+    """
     d = np.asarray(differences, dtype=float)
     if d.size == 0:
         return {"n": 0, "mean": None, "low": None, "high": None}
     rng = np.random.default_rng(BOOTSTRAP_SEED)
     means = d[rng.integers(0, d.size, size=(BOOTSTRAP_RESAMPLES, d.size))].mean(axis=1)
-    low, high = np.quantile(means, [0.025, 0.975])
+    low, high = np.quantile(means, [alpha / 2.0, 1.0 - alpha / 2.0])  # 0.025, 0.975 exactly at the default
     return {"n": int(d.size), "mean": float(d.mean()), "low": float(low), "high": float(high)}
 
 

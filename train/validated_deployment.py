@@ -18,7 +18,9 @@ zero residual, in the run's evaluation env):
 1. it falls in no episode where the base stood;
 2. where both stood, neither its state nor its snap cost is higher than the base's, in any episode;
 3. its return is higher on average with confidence: the lower end of the paired 95 % bootstrap
-   interval of the per-episode return difference (``residual_vs_base.paired_interval``) is > 0.
+   interval of the per-episode return difference (``residual_vs_base.paired_interval``) is > 0
+   (``--alpha``: another level, e.g. 0.05 divided by the number of evaluations for a Bonferroni
+   bound over the whole run).
 
 The **deployed** policy after evaluation k is the last accepted candidate up to k, and the base
 controller alone (a zero residual) until one is. This is a one-sided version of
@@ -53,10 +55,10 @@ from pathlib import Path
 
 from train.arguments import count
 
-#: The rule's confidence: the lower end of the paired bootstrap interval (95 %, two-sided) must be > 0.
+#: The rule in words, recorded on an exported card (with its alpha).
 RULE = (
     "accept the checkpoint of an evaluation iff on the validation episodes it falls nowhere the base stood, "
-    "raises neither cost in any episode both stood, and its paired 95 % bootstrap return interval lies above 0; "
+    "raises neither cost in any episode both stood, and its paired 1 - alpha bootstrap return interval lies above 0; "
     "deploy the last accepted checkpoint, the base alone until one is"
 )
 
@@ -65,8 +67,12 @@ def _stood(episode: dict) -> bool:
     return not episode["terminated"]
 
 
-def judge(base: list[dict], candidate: list[dict]) -> dict:
-    """The rule's three checks of ``candidate`` against ``base`` on the same episodes, and the verdict."""
+def judge(base: list[dict], candidate: list[dict], alpha: float = 0.05) -> dict:
+    """The rule's three checks of ``candidate`` against ``base`` on the same episodes, and the verdict.
+
+    ``alpha``: the return interval is the 1 - alpha two-sided one, so its lower end is a one-sided
+    bound at confidence 1 - alpha / 2.
+    """
     from train.residual_vs_base import paired_interval
 
     pairs = list(zip(base, candidate, strict=True))
@@ -76,7 +82,7 @@ def judge(base: list[dict], candidate: list[dict]) -> dict:
         "higher_cost_where_both_stood": sum(
             c["state_cost_m"] > b["state_cost_m"] or c["snap_cost_m_s4"] > b["snap_cost_m_s4"] for b, c in both
         ),
-        "return_difference": paired_interval([c["return"] - b["return"] for b, c in pairs]),
+        "return_difference": paired_interval([c["return"] - b["return"] for b, c in pairs], alpha),
     }
     low = out["return_difference"]["low"]
     out["accepted"] = bool(
@@ -99,7 +105,7 @@ def against_base(base: list[dict], episodes: list[dict]) -> dict:
     }
 
 
-def deployment(rows: list[dict], base: list[dict], validation_episodes: int) -> dict:
+def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alpha: float = 0.05) -> dict:
     """The rule along one run: ``rows`` its ``eval.jsonl`` rows, ``base`` the base's episodes (same seeds).
 
     Returns the base on the test episodes (``base_test``: an eval.jsonl-like summary) and one
@@ -121,7 +127,7 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int) -> 
         episodes = row["episodes"]
         if [e["seed"] for e in episodes] != seeds:
             raise ValueError(f"the evaluation at {row['timesteps']} steps ran other episodes than the base's")
-        verdict = judge(base[val], episodes[val])
+        verdict = judge(base[val], episodes[val], alpha)
         if verdict["accepted"]:
             deployed = row
         deployed_test = base[test] if deployed is None else deployed["episodes"][test]
@@ -137,6 +143,7 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int) -> 
     base_test = summarize(base[test])
     deployed_tests = [e["deployed_test"] for e in evaluations]
     return {
+        "alpha": alpha,
         "validation_episodes": validation_episodes,
         "test_episodes": n - validation_episodes,
         "base_test": base_test,
@@ -157,7 +164,7 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int) -> 
     }
 
 
-def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None) -> dict:
+def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, alpha: float = 0.05) -> dict:
     """``deployment`` for every run (its ``eval.jsonl`` and ``card.json``), the base run once per evaluation env."""
     import gymnasium as gym
 
@@ -175,7 +182,7 @@ def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None) 
         if key not in bases:
             bases[key] = run_episodes(ZeroResidual(), gym.make(card["env_id"], **env_kwargs), seeds)
         v = len(seeds) // 2 if validation_episodes is None else validation_episodes
-        out[str(run_dir)] = deployment(rows, bases[key], v)
+        out[str(run_dir)] = deployment(rows, bases[key], v, alpha)
     return out
 
 
@@ -221,6 +228,7 @@ def export(out: dict, export_dir: str | Path) -> list[Path]:
             "rule": RULE,
             "source_run": str(run_dir),
             "checkpoint_timesteps": steps,
+            "alpha": result["alpha"],
             "validation_episodes": result["validation_episodes"],
             "test_episodes": result["test_episodes"],
             "command": "python -m train.validated_deployment " + " ".join(sys.argv[1:]),
@@ -262,12 +270,18 @@ def main(argv: list[str]) -> int:
         "--validation-episodes", type=count(1), default=None,
         help="the first V evaluation episodes validate, the rest test (default: half)",
     )  # fmt: skip
+    parser.add_argument(
+        "--alpha", type=float, default=0.05,
+        help="the return interval's 1 - alpha (default 0.05: 95 %%); e.g. 0.05 / evaluations for Bonferroni's",
+    )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="write the whole analysis to this JSON file")
     parser.add_argument("--curves-dir", type=Path, default=None, help="write the two curves' eval.jsonl files here")
     parser.add_argument("--figure", type=Path, default=None, help="draw the two curves into this PNG")
     parser.add_argument("--export", type=Path, default=None, help="copy each run's finally deployed checkpoint here")
     args = parser.parse_args(argv)
-    out = analyse(args.run_dirs, args.validation_episodes)
+    if not 0.0 < args.alpha < 1.0:
+        parser.error(f"argument --alpha: must be in (0, 1), got {args.alpha}")
+    out = analyse(args.run_dirs, args.validation_episodes, args.alpha)
     _print(out)
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=1) + "\n")
