@@ -84,7 +84,8 @@ def test_a_tiny_residual_run_through_the_rule_and_an_exported_checkpoint_that_lo
     assert main([
         "train", "residual-ppo", "--timesteps", "1024", "--out", str(tmp_path), "--n-envs", "2",
         "--params", "n_steps=512", "batch_size=256", "n_epochs=1", warm_start,
-        "--env-kwargs", "max_episode_steps=30", "--eval-freq", "1024", "--checkpoint-freq", "1024",
+        "--env-kwargs", "max_episode_steps=30", "--eval-env-kwargs", "max_episode_steps=40",
+        "--eval-freq", "1024", "--checkpoint-freq", "1024",
         "--eval-episodes", "4", "--no-progress-bar",
     ]) == 0  # fmt: skip
     run_dir = tmp_path / "residual-ppo" / "seed-0"
@@ -98,10 +99,12 @@ def test_a_tiny_residual_run_through_the_rule_and_an_exported_checkpoint_that_lo
     as_if = {str(run_dir): {**out, "finally_deployed_timesteps": 1024}}
     (target,) = vd.export(as_if, tmp_path / "deployed")
     card = json.loads((target / "card.json").read_text())
-    assert (
-        card["validated_deployment"]["checkpoint_timesteps"] == 1024 and card["env_id"] == viscobal_env.RESIDUAL_ENV_ID
-    )
-    obs, _ = gym.make(viscobal_env.RESIDUAL_ENV_ID, max_episode_steps=30).reset(seed=3)
+    assert card["validated_deployment"]["checkpoint_timesteps"] == 1024
+    # deployed where it was validated: the evaluation env's settings, the training env's kept in the record
+    assert card["env_kwargs"] == {"max_episode_steps": 40} == load_agent(target).env_kwargs
+    assert card["validated_deployment"]["training_env_kwargs"] == {"max_episode_steps": 30}
+    assert card["env_id"] == viscobal_env.RESIDUAL_ENV_ID
+    obs, _ = gym.make(viscobal_env.RESIDUAL_ENV_ID, max_episode_steps=40).reset(seed=3)
     checkpoint = load_agent(run_dir / "checkpoints" / "model_1024_steps.zip")
     np.testing.assert_array_equal(load_agent(target).predict(obs)[0], checkpoint.predict(obs)[0])
     with pytest.raises(FileNotFoundError, match="--checkpoint-freq equal to --eval-freq"):

@@ -40,9 +40,10 @@ returns less than the base. ``--curves-dir`` writes both curves as ``eval.jsonl`
 ``eval.learning_curves``; ``--figure`` draws them with the base on the test episodes as the
 reference; ``--export`` copies each run's finally deployed checkpoint (model, VecNormalize
 statistics and the run's card, with the rule's record added) into ``DIR/<run>/``, loadable by
-``agents.loader.load_agent``. The checkpoints of the evaluations must exist
-(``viscobal train --checkpoint-freq`` equal to ``--eval-freq``) for ``--export``; the analysis
-needs only ``eval.jsonl``.
+``agents.loader.load_agent``; the exported card's ``env_kwargs`` are those of the run's evaluation
+env, where the checkpoint was validated (the training env's are kept in its record). The
+checkpoints of the evaluations must exist (``viscobal train --checkpoint-freq`` equal to
+``--eval-freq``) for ``--export``; the analysis needs only ``eval.jsonl`` and ``card.json``.
 """
 
 from __future__ import annotations
@@ -224,9 +225,12 @@ def export(out: dict, export_dir: str | Path) -> list[Path]:
         if stats.is_file():
             shutil.copyfile(stats, target / "vecnormalize.pkl")
         card = json.loads((Path(run_dir) / "card.json").read_text())
+        training_env_kwargs = card["env_kwargs"]
+        card["env_kwargs"] = card.get("eval", {}).get("env_kwargs", training_env_kwargs)  # what was validated
         card["validated_deployment"] = {
             "rule": RULE,
             "source_run": str(run_dir),
+            "training_env_kwargs": training_env_kwargs,
             "checkpoint_timesteps": steps,
             "alpha": result["alpha"],
             "validation_episodes": result["validation_episodes"],
