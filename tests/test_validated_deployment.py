@@ -47,6 +47,15 @@ def test_judge_accepts_only_a_sure_improvement_that_adds_no_fall_and_raises_no_c
     assert vd.judge(base, snap)["higher_cost_where_both_stood"] == 1 and not vd.judge(base, snap)["accepted"]
 
 
+def test_too_few_episodes_that_differ_from_the_base_leave_no_evidence():
+    """A gated residual differs from its base in few episodes; below ~4 of them the lower end is exactly 0."""
+    base = [_episode(k, 1000.0, fell=True) for k in range(50)]
+    three = _shifted(base, [100.0] * 3 + [0.0] * 47)
+    assert vd.judge(base, three)["return_difference"]["low"] == 0.0 and not vd.judge(base, three)["accepted"]
+    eight = _shifted(base, [100.0] * 8 + [0.0] * 42)
+    assert vd.judge(base, eight)["return_difference"]["low"] > 0.0 and vd.judge(base, eight)["accepted"]
+
+
 def test_a_stricter_alpha_asks_for_more_evidence():
     base = _base()
     marginal = _shifted(base, [3.0, 3.0, 3.0, 3.0, -1.0, 0.0, 0.0, 0.0])

@@ -10,7 +10,14 @@ This module asks the question deployment asks instead: given the run's evaluatio
 episodes, ``train.callbacks``), which policy would a cautious user put on the robot at each
 point of training, and is *that* ever worse than the base?
 
-The evaluation episodes are split: the first V (default: half) **validate**, the rest **test**.
+The evaluation episodes are split: the first V **validate**, the rest **test**. V defaults to
+70 % of them (``DEFAULT_VALIDATION_SHARE``): a gated residual differs from its base only in the
+episodes where its gate opens (about 1 in 10 on the hard distribution under the 9000-episode
+predictor), and with k such episodes among V a bootstrap resample misses all of them with
+probability (1 - k / V)^V ~ exp(-k); once that exceeds 2.5 % (k < 4) the interval's lower end
+is exactly 0 and no candidate can pass condition 3 below. Half of 100 episodes (k = 3-5) was
+the first default and never accepted a candidate of ``agents/trials/gated-residual-predictor-eval``'s
+retraining for that reason (``agents/trials/README.md``).
 At evaluation k the checkpoint of that evaluation (the candidate) is **accepted** if, on the
 validation episodes, against the base alone on the same episodes (``residual_vs_base``'s
 zero residual, in the run's evaluation env):
@@ -56,6 +63,8 @@ from pathlib import Path
 
 from train.arguments import count
 
+#: The share of a run's evaluation episodes that validate by default (module docstring).
+DEFAULT_VALIDATION_SHARE = 0.7
 #: The rule in words, recorded on an exported card (with its alpha).
 RULE = (
     "accept the checkpoint of an evaluation iff on the validation episodes it falls nowhere the base stood, "
@@ -182,7 +191,7 @@ def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, 
         key = (card["env_id"], json.dumps(env_kwargs, sort_keys=True), seeds)
         if key not in bases:
             bases[key] = run_episodes(ZeroResidual(), gym.make(card["env_id"], **env_kwargs), seeds)
-        v = len(seeds) // 2 if validation_episodes is None else validation_episodes
+        v = round(DEFAULT_VALIDATION_SHARE * len(seeds)) if validation_episodes is None else validation_episodes
         out[str(run_dir)] = deployment(rows, bases[key], v, alpha)
     return out
 
@@ -272,7 +281,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("run_dirs", nargs="+", help="residual training runs (viscobal train's seed-S)")
     parser.add_argument(
         "--validation-episodes", type=count(1), default=None,
-        help="the first V evaluation episodes validate, the rest test (default: half)",
+        help="the first V evaluation episodes validate, the rest test (default: 70 %%)",
     )  # fmt: skip
     parser.add_argument(
         "--alpha", type=float, default=0.05,
