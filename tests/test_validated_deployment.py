@@ -1,6 +1,7 @@
 """``train.validated_deployment``: the rule on made-up evaluations, and a tiny residual run through it."""
 
 import json
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -115,6 +116,10 @@ def test_a_tiny_residual_run_through_the_rule_and_an_exported_checkpoint_that_lo
     assert card["env_id"] == viscobal_env.RESIDUAL_ENV_ID
     obs, _ = gym.make(viscobal_env.RESIDUAL_ENV_ID, max_episode_steps=40).reset(seed=3)
     checkpoint = load_agent(run_dir / "checkpoints" / "model_1024_steps.zip")
+    np.testing.assert_array_equal(load_agent(target).predict(obs)[0], checkpoint.predict(obs)[0])
+    shutil.rmtree(target)
+    shutil.rmtree(run_dir / "checkpoints")  # the last evaluation's policy is the final model too
+    (target,) = vd.export(as_if, tmp_path / "deployed")
     np.testing.assert_array_equal(load_agent(target).predict(obs)[0], checkpoint.predict(obs)[0])
     with pytest.raises(FileNotFoundError, match="--checkpoint-freq equal to --eval-freq"):
         vd.export({str(run_dir): {**out, "finally_deployed_timesteps": 512}}, tmp_path / "none")

@@ -50,7 +50,8 @@ statistics and the run's card, with the rule's record added) into ``DIR/<run>/``
 ``agents.loader.load_agent``; the exported card's ``env_kwargs`` are those of the run's evaluation
 env, where the checkpoint was validated (the training env's are kept in its record). The
 checkpoints of the evaluations must exist (``viscobal train --checkpoint-freq`` equal to
-``--eval-freq``) for ``--export``; the analysis needs only ``eval.jsonl`` and ``card.json``.
+``--eval-freq``) for ``--export``, but for the last one, whose policy is the run's final model;
+the analysis needs only ``eval.jsonl`` and ``card.json``.
 """
 
 from __future__ import annotations
@@ -221,8 +222,11 @@ def export(out: dict, export_dir: str | Path) -> list[Path]:
         if steps is None:
             print(f"{run_dir}: no checkpoint was accepted; the deployed policy is the base alone (nothing exported)")
             continue
+        card = json.loads((Path(run_dir) / "card.json").read_text())
         source = Path(run_dir) / "checkpoints"
         model, stats = source / f"model_{steps}_steps.zip", source / f"model_vecnormalize_{steps}_steps.pkl"
+        if not model.is_file() and steps == card.get("total_timesteps"):  # the last evaluation: the final model
+            model, stats = Path(run_dir) / "model.zip", Path(run_dir) / "vecnormalize.pkl"
         if not model.is_file():
             raise FileNotFoundError(
                 f"{str(model)!r} does not exist: --export needs a checkpoint at every evaluation "
@@ -233,7 +237,6 @@ def export(out: dict, export_dir: str | Path) -> list[Path]:
         shutil.copyfile(model, target / "model.zip")
         if stats.is_file():
             shutil.copyfile(stats, target / "vecnormalize.pkl")
-        card = json.loads((Path(run_dir) / "card.json").read_text())
         training_env_kwargs = card["env_kwargs"]
         card["env_kwargs"] = card.get("eval", {}).get("env_kwargs", training_env_kwargs)  # what was validated
         card["validated_deployment"] = {
