@@ -415,3 +415,37 @@ def test_kwargs_option_merges_json_objects_and_key_value_tokens():
     args = parser.parse_args(["--env-kwargs", '{"residual_scale": 0.2, "policy_period": 5}', "policy_period=10"])
     assert args.env_kwargs == {"residual_scale": 0.2, "policy_period": 10}  # later keys win
     assert parser.parse_args([]).env_kwargs is None
+
+
+def test_sigterm_of_a_parallel_run_stops_its_children_with_a_checkpoint(tmp_path):
+    """``kill`` of ``viscobal train --jobs 2`` reaches its children as Ctrl-C would: no run is left training."""
+    import signal
+    import time
+
+    import psutil
+
+    err = tmp_path / "stderr"
+    argv = ["train", "ppo", "--seeds", "0", "1", "--jobs", "2", "--timesteps", "1000000", *TINY_PPO]
+    argv += ["--eval-freq", "0", "--eval-episodes", "1", "--out", str(tmp_path)]
+    with err.open("w") as stderr:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "viscobal.cli", *argv],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr,
+        )  # fmt: skip
+    parent, deadline = psutil.Process(proc.pid), time.monotonic() + 180
+    runs = [tmp_path / "ppo" / f"seed-{seed}" for seed in (0, 1)]
+    while len(parent.children()) < 2 or not all((run / "logs/from-0/progress.csv").is_file() for run in runs):
+        assert proc.poll() is None and time.monotonic() < deadline, err.read_text()
+        time.sleep(0.1)
+    children = parent.children()
+    proc.terminate()
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM
+    _, alive = psutil.wait_procs(children, timeout=10)
+    for process in alive:
+        process.kill()
+    assert not alive, f"runs {[p.pid for p in alive]} outlived their parent"
+    assert "viscobal train: stopped by SIGTERM" in err.read_text()
+    for run in runs:
+        card = json.loads((run / "card.json").read_text())
+        assert card["status"] == "interrupted" and card["total_timesteps"] < 1000000
+        assert list((run / "checkpoints").glob("model_*_steps.zip"))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -193,10 +194,23 @@ def _summary(card: dict[str, Any]) -> str:
 
 
 def _run_parallel(plans: list, jobs: int) -> int:
-    """Each plan as a ``viscobal train`` child process, ``jobs`` at a time; 0 if all succeed."""
+    """Each plan as a ``viscobal train`` child process, ``jobs`` at a time; 0 if all succeed.
+
+    Ctrl-C reaches the children from the terminal: they save a checkpoint and stop, and so does
+    this process (exit status 130). A SIGTERM of this process is passed on to the running
+    children as that SIGINT, so that a ``kill`` of the parent does not leave them training
+    (exit status 128 + SIGTERM).
+    """
     waiting = list(plans)
     running: dict[subprocess.Popen, Any] = {}
     failed = 0
+    terminated = []
+
+    def on_sigterm(signum, frame):
+        terminated.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         while waiting or running:
             while waiting and len(running) < jobs:
@@ -213,11 +227,22 @@ def _run_parallel(plans: list, jobs: int) -> int:
             status = "done" if child.returncode == 0 else f"failed (exit status {child.returncode}, see train.log)"
             failed += child.returncode != 0
             print(f"{p.config.algo} seed {p.config.seed}: {status}", flush=True)
-    except KeyboardInterrupt:  # the children got the terminal's SIGINT too: they checkpoint and stop
+    except KeyboardInterrupt:  # after Ctrl-C the children got the terminal's SIGINT too; after SIGTERM, not
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the children are stopping: let them finish their checkpoint
+        if terminated:
+            for child in running:
+                child.send_signal(signal.SIGINT)
         for child in running:
             child.wait()
+        if terminated:
+            print(
+                "viscobal train: stopped by SIGTERM; runs saved a checkpoint; continue with --resume", file=sys.stderr
+            )
+            return 128 + signal.SIGTERM
         print("interrupted: runs saved a checkpoint; continue with --resume", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 1 if failed else 0
 
 
