@@ -418,7 +418,11 @@ def test_kwargs_option_merges_json_objects_and_key_value_tokens():
 
 
 def test_sigterm_of_a_parallel_run_stops_its_children_with_a_checkpoint(tmp_path):
-    """``kill`` of ``viscobal train --jobs 2`` reaches its children as Ctrl-C would: no run is left training."""
+    """``kill`` of ``viscobal train --jobs 2`` reaches its children as Ctrl-C would: no run is left training.
+
+    Started with SIGINT ignored, as a shell's background job is (and as CI ran it): the children
+    must stop on what the parent passes on, not on an inherited SIGINT handler.
+    """
     import signal
     import time
 
@@ -431,10 +435,16 @@ def test_sigterm_of_a_parallel_run_stops_its_children_with_a_checkpoint(tmp_path
         proc = subprocess.Popen(
             [sys.executable, "-m", "viscobal.cli", *argv],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
         )  # fmt: skip
     parent, deadline = psutil.Process(proc.pid), time.monotonic() + 180
     runs = [tmp_path / "ppo" / f"seed-{seed}" for seed in (0, 1)]
-    while len(parent.children()) < 2 or not all((run / "logs/from-0/progress.csv").is_file() for run in runs):
+
+    def training(run):  # a first rollout logged: learn() has started its callbacks
+        progress = run / "logs/from-0/progress.csv"
+        return progress.is_file() and len(progress.read_text().splitlines()) >= 2
+
+    while len(parent.children()) < 2 or not all(training(run) for run in runs):
         assert proc.poll() is None and time.monotonic() < deadline, err.read_text()
         time.sleep(0.1)
     children = parent.children()

@@ -10,6 +10,7 @@ directories (a fresh run must not overwrite one; ``--resume`` needs one).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
 import signal
@@ -193,18 +194,14 @@ def _summary(card: dict[str, Any]) -> str:
     return f"{line}, {card['status']}"
 
 
-def _run_parallel(plans: list, jobs: int) -> int:
-    """Each plan as a ``viscobal train`` child process, ``jobs`` at a time; 0 if all succeed.
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """While inside, SIGTERM raises KeyboardInterrupt in the main thread (as Ctrl-C does); yields the signals seen.
 
-    Ctrl-C reaches the children from the terminal: they save a checkpoint and stop, and so does
-    this process (exit status 130). A SIGTERM of this process is passed on to the running
-    children as that SIGINT, so that a ``kill`` of the parent does not leave them training
-    (exit status 128 + SIGTERM).
+    A run then saves a checkpoint and its card ("interrupted") on ``kill`` too, whatever the
+    disposition of SIGINT it inherited (a shell's background job starts with SIGINT ignored).
     """
-    waiting = list(plans)
-    running: dict[subprocess.Popen, Any] = {}
-    failed = 0
-    terminated = []
+    terminated: list[int] = []
 
     def on_sigterm(signum, frame):
         terminated.append(signum)
@@ -212,37 +209,58 @@ def _run_parallel(plans: list, jobs: int) -> int:
 
     previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        while waiting or running:
-            while waiting and len(running) < jobs:
-                p = waiting.pop(0)
-                p.config.run_dir.mkdir(parents=True, exist_ok=True)
-                log = (p.config.run_dir / "train.log").open("a")
-                argv = [sys.executable, "-m", "viscobal.cli", *train_argv(p, resume=p.config.resume)[1:]]
-                child = subprocess.Popen([*argv, "--no-progress-bar"], stdout=log, stderr=subprocess.STDOUT)
-                log.close()
-                running[child] = p
-                print(f"started {p.config.algo} seed {p.config.seed} (pid {child.pid}): {p.config.run_dir}/train.log")
-            child = _wait_any(running)
-            p = running.pop(child)
-            status = "done" if child.returncode == 0 else f"failed (exit status {child.returncode}, see train.log)"
-            failed += child.returncode != 0
-            print(f"{p.config.algo} seed {p.config.seed}: {status}", flush=True)
-    except KeyboardInterrupt:  # after Ctrl-C the children got the terminal's SIGINT too; after SIGTERM, not
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the children are stopping: let them finish their checkpoint
-        if terminated:
-            for child in running:
-                child.send_signal(signal.SIGINT)
-        for child in running:
-            child.wait()
-        if terminated:
-            print(
-                "viscobal train: stopped by SIGTERM; runs saved a checkpoint; continue with --resume", file=sys.stderr
-            )
-            return 128 + signal.SIGTERM
-        print("interrupted: runs saved a checkpoint; continue with --resume", file=sys.stderr)
-        return 130
+        yield terminated
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def _stopped(terminated: list[int], what: str) -> int:
+    """The message and exit status of a run stopped by SIGTERM (128 + SIGTERM) or Ctrl-C (130)."""
+    if terminated:
+        print(f"viscobal train: stopped by SIGTERM; {what} saved a checkpoint; continue with --resume", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    print(f"interrupted: {what} saved a checkpoint; continue with --resume", file=sys.stderr)
+    return 130
+
+
+def _run_parallel(plans: list, jobs: int) -> int:
+    """Each plan as a ``viscobal train`` child process, ``jobs`` at a time; 0 if all succeed.
+
+    Ctrl-C reaches the children from the terminal: they save a checkpoint and stop, and so does
+    this process (exit status 130). A SIGTERM of this process is passed on to the running
+    children, which take it as Ctrl-C (``_sigterm_as_interrupt``), so that a ``kill`` of the parent
+    does not leave them training (exit status 128 + SIGTERM).
+    """
+    waiting = list(plans)
+    running: dict[subprocess.Popen, Any] = {}
+    failed = 0
+    with _sigterm_as_interrupt() as terminated:
+        try:
+            while waiting or running:
+                while waiting and len(running) < jobs:
+                    p = waiting.pop(0)
+                    p.config.run_dir.mkdir(parents=True, exist_ok=True)
+                    log = (p.config.run_dir / "train.log").open("a")
+                    argv = [sys.executable, "-m", "viscobal.cli", *train_argv(p, resume=p.config.resume)[1:]]
+                    child = subprocess.Popen([*argv, "--no-progress-bar"], stdout=log, stderr=subprocess.STDOUT)
+                    log.close()
+                    running[child] = p
+                    print(
+                        f"started {p.config.algo} seed {p.config.seed} (pid {child.pid}): {p.config.run_dir}/train.log"
+                    )
+                child = _wait_any(running)
+                p = running.pop(child)
+                status = "done" if child.returncode == 0 else f"failed (exit status {child.returncode}, see train.log)"
+                failed += child.returncode != 0
+                print(f"{p.config.algo} seed {p.config.seed}: {status}", flush=True)
+        except KeyboardInterrupt:  # after Ctrl-C the children got the terminal's SIGINT too; after SIGTERM, not
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the children are stopping: let them save their checkpoint
+            if terminated:
+                for child in running:
+                    child.terminate()
+            for child in running:
+                child.wait()
+            return _stopped(terminated, "runs")
     return 1 if failed else 0
 
 
@@ -264,13 +282,13 @@ def run(args: argparse.Namespace) -> int:
         return _run_parallel(plans, args.jobs)
     from train.run import train_run
 
-    for p in plans:
-        try:
-            card = train_run(p)
-        except KeyboardInterrupt:
-            print(f"interrupted: {p.config.run_dir} saved a checkpoint; continue with --resume", file=sys.stderr)
-            return 130
-        print(f"{_summary(card)} -> {p.config.run_dir}", flush=True)
+    with _sigterm_as_interrupt() as terminated:
+        for p in plans:
+            try:
+                card = train_run(p)
+            except KeyboardInterrupt:
+                return _stopped(terminated, str(p.config.run_dir))
+            print(f"{_summary(card)} -> {p.config.run_dir}", flush=True)
     return 0
 
 
