@@ -251,9 +251,12 @@ def paired(pairs: list[tuple[dict, dict]]) -> dict:
     return out
 
 
-def evaluation_env_kwargs(agent) -> dict:
-    """The kwargs of the env the run's learning curve was evaluated in (its card's, else the training env's)."""
-    return agent.card.get("eval", {}).get("env_kwargs", agent.env_kwargs)
+def curve_env_kwargs(card: dict) -> dict:
+    """The kwargs of the env a run's learning curve was evaluated in: its card's evaluation env, else its training env.
+
+    (Not ``eval.agent_episode.evaluation_env_kwargs``, which takes the training distribution out.)
+    """
+    return card.get("eval", {}).get("env_kwargs", card["env_kwargs"])
 
 
 def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None) -> dict:
@@ -268,7 +271,7 @@ def curve_against_base(run_dir: str | Path, agent, base_runs: dict | None = None
 
     rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines()]
     seeds = tuple(e["seed"] for e in rows[0]["episodes"])
-    env_kwargs = evaluation_env_kwargs(agent)
+    env_kwargs = curve_env_kwargs(agent.card)
     key = (agent.env_id, json.dumps(env_kwargs, sort_keys=True), seeds)
     base_runs = {} if base_runs is None else base_runs
     if key not in base_runs:

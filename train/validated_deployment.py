@@ -74,8 +74,18 @@ RULE = (
 )
 
 
-def _stood(episode: dict) -> bool:
-    return not episode["terminated"]
+def _return_difference(base: list[dict], episodes: list[dict], alpha: float = 0.05) -> dict:
+    """The paired bootstrap interval of the per-episode return difference (``episodes`` minus ``base``)."""
+    from train.residual_vs_base import paired_interval
+
+    return paired_interval([e["return"] - b["return"] for b, e in zip(base, episodes, strict=True)], alpha)
+
+
+def _whys(base: list[dict], episodes: list[dict]) -> list[list[str]]:
+    """Per episode, how ``episodes`` are worse than the base alone: ``residual_vs_base``'s one rule."""
+    from train.residual_vs_base import _worse, envelope
+
+    return [_worse(envelope([b]), e) for b, e in zip(base, episodes, strict=True)]
 
 
 def judge(base: list[dict], candidate: list[dict], alpha: float = 0.05) -> dict:
@@ -84,16 +94,13 @@ def judge(base: list[dict], candidate: list[dict], alpha: float = 0.05) -> dict:
     ``alpha``: the return interval is the 1 - alpha two-sided one, so its lower end is a one-sided
     bound at confidence 1 - alpha / 2.
     """
-    from train.residual_vs_base import paired_interval
+    from train.residual_vs_base import FELL, HIGHER_SNAP, HIGHER_STATE
 
-    pairs = list(zip(base, candidate, strict=True))
-    both = [(b, c) for b, c in pairs if _stood(b) and _stood(c)]
+    whys = _whys(base, candidate)
     out = {
-        "falls_where_base_stood": sum(_stood(b) and not _stood(c) for b, c in pairs),
-        "higher_cost_where_both_stood": sum(
-            c["state_cost_m"] > b["state_cost_m"] or c["snap_cost_m_s4"] > b["snap_cost_m_s4"] for b, c in both
-        ),
-        "return_difference": paired_interval([c["return"] - b["return"] for b, c in pairs], alpha),
+        "falls_where_base_stood": sum(FELL in why for why in whys),
+        "higher_cost_where_both_stood": sum(HIGHER_STATE in why or HIGHER_SNAP in why for why in whys),
+        "return_difference": _return_difference(base, candidate, alpha),
     }
     low = out["return_difference"]["low"]
     out["accepted"] = bool(
@@ -105,14 +112,14 @@ def judge(base: list[dict], candidate: list[dict], alpha: float = 0.05) -> dict:
 def against_base(base: list[dict], episodes: list[dict]) -> dict:
     """``episodes`` against ``base`` (the same episodes): means, per-episode counts and the paired return interval."""
     from train.callbacks import summarize
-    from train.residual_vs_base import paired_interval
+    from train.residual_vs_base import FELL, LOWER_RETURN
 
-    pairs = list(zip(base, episodes, strict=True))
+    whys = _whys(base, episodes)
     return {
         **summarize(episodes),
-        "falls_where_base_stood": sum(_stood(b) and not _stood(e) for b, e in pairs),
-        "episodes_with_lower_return": sum(e["return"] < b["return"] for b, e in pairs),
-        "return_difference": paired_interval([e["return"] - b["return"] for b, e in pairs]),
+        "falls_where_base_stood": sum(FELL in why for why in whys),
+        "episodes_with_lower_return": sum(LOWER_RETURN in why for why in whys),
+        "return_difference": _return_difference(base, episodes),
     }
 
 
@@ -177,21 +184,20 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alp
 
 def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, alpha: float = 0.05) -> dict:
     """``deployment`` for every run (its ``eval.jsonl`` and ``card.json``), the base run once per evaluation env."""
-    import gymnasium as gym
-
-    import viscobal_env  # noqa: F401  (registers the env ids)
+    from eval.learning_curves import read_eval_log
     from train.callbacks import run_episodes
-    from train.residual_vs_base import ZeroResidual
+    from train.residual_vs_base import ZeroResidual, curve_env_kwargs
+    from train.run import make_env
 
     out, bases = {}, {}
     for run_dir in run_dirs:
-        rows = [json.loads(line) for line in (Path(run_dir) / "eval.jsonl").read_text().splitlines() if line.strip()]
+        rows = read_eval_log(run_dir)
         card = json.loads((Path(run_dir) / "card.json").read_text())
-        env_kwargs = card.get("eval", {}).get("env_kwargs", card["env_kwargs"])  # the env its curve was evaluated in
+        env_kwargs = curve_env_kwargs(card)
         seeds = tuple(e["seed"] for e in rows[0]["episodes"])
         key = (card["env_id"], json.dumps(env_kwargs, sort_keys=True), seeds)
         if key not in bases:
-            bases[key] = run_episodes(ZeroResidual(), gym.make(card["env_id"], **env_kwargs), seeds)
+            bases[key] = run_episodes(ZeroResidual(), make_env(card["env_id"], **env_kwargs), seeds)
         v = round(DEFAULT_VALIDATION_SHARE * len(seeds)) if validation_episodes is None else validation_episodes
         out[str(run_dir)] = deployment(rows, bases[key], v, alpha)
     return out
@@ -216,6 +222,8 @@ def write_curves(out: dict, curves_dir: str | Path) -> dict[str, list[Path]]:
 
 def export(out: dict, export_dir: str | Path) -> list[Path]:
     """Copy each run's finally deployed checkpoint, its statistics and the annotated card (module docstring)."""
+    from train.residual_vs_base import curve_env_kwargs
+
     written = []
     for run_dir, result in out.items():
         steps = result["finally_deployed_timesteps"]
@@ -238,7 +246,7 @@ def export(out: dict, export_dir: str | Path) -> list[Path]:
         if stats.is_file():
             shutil.copyfile(stats, target / "vecnormalize.pkl")
         training_env_kwargs = card["env_kwargs"]
-        card["env_kwargs"] = card.get("eval", {}).get("env_kwargs", training_env_kwargs)  # what was validated
+        card["env_kwargs"] = curve_env_kwargs(card)  # where it was validated
         card["validated_deployment"] = {
             "rule": RULE,
             "source_run": str(run_dir),
