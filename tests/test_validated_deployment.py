@@ -127,3 +127,68 @@ def test_a_tiny_residual_run_through_the_rule_and_an_exported_checkpoint_that_lo
     groups = vd.write_curves({str(run_dir): out}, tmp_path / "curves")
     rows = [json.loads(line) for line in (groups["deployed"][0] / "eval.jsonl").read_text().splitlines()]
     assert [r["timesteps"] for r in rows] == [0, 1024] and rows[0]["mean_reward"] == out["base_test"]["mean_reward"]
+
+
+def _deployment_log(run_dir):
+    return [json.loads(line) for line in (run_dir / vd.DEPLOYMENT_LOG).read_text().splitlines()]
+
+
+def test_the_rule_applied_during_training_gives_the_analysis_made_afterwards(tmp_path):
+    assert main([
+        "train", "residual-ppo", "--timesteps", "2048", "--out", str(tmp_path), "--n-envs", "2",
+        "--params", "n_steps=512", "batch_size=256", "n_epochs=1", "--env-kwargs", "max_episode_steps=30",
+        "--eval-freq", "1024", "--checkpoint-freq", "0", "--eval-episodes", "6", "--no-progress-bar",
+    ]) == 0  # fmt: skip
+    run_dir = tmp_path / "residual-ppo" / "seed-0"
+    card = json.loads((run_dir / "card.json").read_text())
+    assert card["deployment"]["validation_episodes"] == 4 and card["deployment"]["test_episodes"] == 2
+    lines = _deployment_log(run_dir)
+    out = vd.analyse([run_dir])[str(run_dir)]
+    assert [line["timesteps"] for line in lines] == [e["timesteps"] for e in out["evaluations"]] == [0, 1024, 2048]
+    for line, e in zip(lines, out["evaluations"], strict=True):
+        assert line["validation"] == e["validation"]
+        assert line["deployed_timesteps"] == e["deployed_timesteps"] and line["deployed_test"] == e["deployed_test"]
+
+
+def test_an_accepted_evaluation_is_checkpointed_deployed_and_kept_across_resume(tmp_path, monkeypatch, capsys):
+    real_judge, calls = vd.judge, []
+
+    def second_call_accepted(base, candidate, alpha=0.05):  # the actor is frozen: force one acceptance
+        calls.append(1)
+        return {**real_judge(base, candidate, alpha), "accepted": len(calls) == 2}
+
+    monkeypatch.setattr(vd, "judge", second_call_accepted)
+    warm_start = 'callback=[{"train.callbacks.ResidualWarmStart": {"critic_only_steps": 100000}}]'
+    train = [
+        "train", "residual-ppo", "--out", str(tmp_path), "--n-envs", "2",
+        "--params", "n_steps=512", "batch_size=256", "n_epochs=1", warm_start,
+        "--env-kwargs", "max_episode_steps=30", "--eval-env-kwargs", "max_episode_steps=40",
+        "--eval-freq", "1024", "--checkpoint-freq", "0", "--eval-episodes", "4", "--no-progress-bar",
+    ]  # fmt: skip
+    assert main([*train, "--timesteps", "2048"]) == 0
+    run_dir = tmp_path / "residual-ppo" / "seed-0"
+    lines = _deployment_log(run_dir)
+    assert [line["validation"]["accepted"] for line in lines] == [False, True, False]
+    assert [line["deployed_timesteps"] for line in lines] == [None, 1024, 1024]
+    assert "deployed: the policy of 1024 steps" in capsys.readouterr().out
+    checkpoint = run_dir / "checkpoints" / "model_1024_steps.zip"  # written for the acceptance (no frequency)
+    deployed = run_dir / vd.DEPLOYED
+    card = json.loads((deployed / "card.json").read_text())
+    assert card["validated_deployment"]["checkpoint_timesteps"] == 1024
+    assert card["env_kwargs"] == {"max_episode_steps": 40}  # validated in the evaluation env
+    obs, _ = gym.make(viscobal_env.RESIDUAL_ENV_ID, max_episode_steps=40).reset(seed=3)
+    np.testing.assert_array_equal(load_agent(deployed).predict(obs)[0], load_agent(checkpoint).predict(obs)[0])
+
+    assert main([*train, "--timesteps", "3072", "--resume"]) == 0  # from the 2048 checkpoint: one more evaluation
+    assert [line["deployed_timesteps"] for line in _deployment_log(run_dir)] == [None, 1024, 1024, 1024]
+    assert json.loads((deployed / "card.json").read_text())["validated_deployment"]["checkpoint_timesteps"] == 1024
+
+    rows = [json.loads(line) for line in (run_dir / "eval.jsonl").read_text().splitlines()]
+    tracker = vd.DeploymentTracker(run_dir, make_env=None, n_episodes=4, save_checkpoint=None)
+    shutil.rmtree(deployed)
+    tracker.start(rows)  # a deployed/ out of step with the log is brought back from the checkpoint
+    assert json.loads((deployed / "card.json").read_text())["validated_deployment"]["checkpoint_timesteps"] == 1024
+    tracker.start(rows[:1])  # a run restarted before the acceptance: its line and the policy go
+    assert len(_deployment_log(run_dir)) == 1 and not deployed.exists()
+    with pytest.raises(ValueError, match="n_episodes must be >= 2"):
+        vd.DeploymentTracker(run_dir, make_env=None, n_episodes=1, save_checkpoint=None)

@@ -125,6 +125,9 @@ class CostEvalCallback(BaseCallback):
         n_episodes: episodes per evaluation.
         log_path: the JSON-lines file, appended to.
         wall_offset: seconds of training in earlier segments of the run (``--resume``).
+        on_evaluation: called with each evaluation's row after it is logged; the dict of scalars
+            it returns is recorded to SB3's logger with the evaluation (``viscobal train`` passes
+            ``train.validated_deployment.DeploymentTracker.update`` for a residual run).
         verbose: 1 prints one line per evaluation.
     """
 
@@ -137,9 +140,11 @@ class CostEvalCallback(BaseCallback):
         n_episodes: int,
         log_path: Path,
         wall_offset: float = 0.0,
+        on_evaluation=None,
         verbose: int = 1,
     ) -> None:
         super().__init__(verbose)
+        self.on_evaluation = on_evaluation
         self.make_env = make_env
         self.env_id = env_id
         self.env_kwargs = dict(env_kwargs)
@@ -185,13 +190,6 @@ class CostEvalCallback(BaseCallback):
         }
         with self.log_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
-        for key in ("mean_reward", "mean_state_cost_m", "mean_snap_cost_m_s4", "fall_rate", "mean_episode_length"):
-            if row[key] is not None:
-                self.logger.record(f"eval/{key}", row[key])
-        self.logger.record("time/wall_time_s", row["wall_time_s"])
-        self.logger.dump(timesteps)
-        self.last_eval_timesteps = timesteps
-        self._schedule.due = False
         if self.verbose:
             state, snap = row["mean_state_cost_m"], row["mean_snap_cost_m_s4"]
             print(
@@ -201,6 +199,16 @@ class CostEvalCallback(BaseCallback):
                 f"falls {row['fall_rate']:.0%}, length {row['mean_episode_length']:.0f} steps",
                 flush=True,
             )
+        for key in ("mean_reward", "mean_state_cost_m", "mean_snap_cost_m_s4", "fall_rate", "mean_episode_length"):
+            if row[key] is not None:
+                self.logger.record(f"eval/{key}", row[key])
+        if self.on_evaluation is not None:
+            for key, value in self.on_evaluation(row).items():
+                self.logger.record(key, value)
+        self.logger.record("time/wall_time_s", row["wall_time_s"])
+        self.logger.dump(timesteps)
+        self.last_eval_timesteps = timesteps
+        self._schedule.due = False
         return row
 
 

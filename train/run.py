@@ -8,6 +8,10 @@ A run is (algorithm, seed) in ``<out>/<algo>/seed-<seed>/``::
     eval.jsonl                 one line per evaluation (``train.callbacks``): the learning curve
     checkpoints/               model_<N>_steps.zip, model_vecnormalize_<N>_steps.pkl, and for
                                SAC the newest model_replay_buffer_<N>_steps.pkl
+    deployment.jsonl, deployed/  a residual run (>= 2 evaluation episodes): the validated
+                               deployment applied as the evaluations come, its verdicts and the
+                               policy it deploys (``train.validated_deployment``; ``deployed/``
+                               is absent while the base controller alone is deployed)
     logs/from-<N>/             SB3's progress.csv and the training envs' monitor files
                                (episode return, length, state and snap cost) of the segment
                                that started at step N: monitor.csv for the batched env, one
@@ -51,6 +55,8 @@ from pathlib import Path
 from typing import Any
 
 from train.hyperparameters import ALGORITHMS, Algorithm, Hyperparams, describe, load_hyperparams
+from train.validated_deployment import DeploymentTracker, tracker_settings
+from viscobal_env import RESIDUAL_ENV_ID
 from viscobal_env.errors import ConfigError
 
 CARD = "card.json"
@@ -418,6 +424,7 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
             "log": EVAL_LOG,
             "env_kwargs": plan.eval_env_kwargs,
         },
+        "deployment": tracker_settings(plan.config.eval_episodes) if deploys(plan) else None,
         "vec_env": vec_env_kind(plan),
         "torch_threads": plan.config.torch_threads,
         "tensorboard": tensorboard_available(),
@@ -463,6 +470,11 @@ def _build_model(plan: Plan, venv):
     return model, venv
 
 
+def deploys(plan: Plan) -> bool:
+    """Whether the run applies the validated-deployment rule as it trains: a residual env, >= 2 evaluation episodes."""
+    return plan.env_id == RESIDUAL_ENV_ID and plan.config.eval_episodes >= 2
+
+
 def _truncate_eval_log(path: Path, timesteps: int) -> None:
     """Drop the evaluations after ``timesteps`` (made after the checkpoint a resumed run restarts from)."""
     if path.is_file():
@@ -501,16 +513,32 @@ def train_run(plan: Plan) -> dict[str, Any]:
     checkpoints = RunCheckpointCallback(
         plan.config.checkpoint_freq, run_dir / CHECKPOINTS, on_save=functools.partial(record, "running")
     )
+    make_eval_env = functools.partial(make_env, plan.env_id, **plan.eval_env_kwargs)
+    record("running")
+    tracker = None
+    if deploys(plan):
+
+        def checkpoint_now() -> tuple[Path, Path]:
+            n = model.num_timesteps
+            path = run_dir / CHECKPOINTS / f"model_{n}_steps.zip"
+            if not path.is_file():
+                checkpoints.save()
+            return path, path.with_name(f"model_vecnormalize_{n}_steps.pkl")
+
+        from eval.learning_curves import read_eval_log
+
+        tracker = DeploymentTracker(run_dir, make_eval_env, plan.config.eval_episodes, checkpoint_now)
+        tracker.start(read_eval_log(run_dir) if (run_dir / EVAL_LOG).is_file() else [])
     evaluation = CostEvalCallback(
-        functools.partial(make_env, plan.env_id, **plan.eval_env_kwargs),
+        make_eval_env,
         plan.env_id,
         plan.eval_env_kwargs,
         plan.config.eval_freq,
         plan.config.eval_episodes,
         run_dir / EVAL_LOG,
         wall_offset=sum(s["wall_time_s"] for s in segments),
+        on_evaluation=None if tracker is None else tracker.observe,
     )
-    record("running")
     try:
         model.learn(
             plan.timesteps - model.num_timesteps,

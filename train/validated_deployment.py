@@ -52,6 +52,23 @@ env, where the checkpoint was validated (the training env's are kept in its reco
 checkpoints of the evaluations must exist (``viscobal train --checkpoint-freq`` equal to
 ``--eval-freq``) for ``--export``, but for the last one, whose policy is the run's final model;
 the analysis needs only ``eval.jsonl`` and ``card.json``.
+
+**During training** (``DeploymentTracker``): ``viscobal train`` applies the same rule to a
+residual run as its evaluations come (the residual env, at least 2 evaluation episodes, the
+defaults above), so the run directory itself holds what to deploy:
+
+    deployment.jsonl   one line per evaluation: timesteps, the validation verdict (``judge``),
+                       deployed_timesteps (None: the base alone) and the deployed policy against
+                       the base on the test episodes (``against_base``)
+    deployed/          the last accepted policy: model.zip, vecnormalize.pkl and card.json (the
+                       run's card with the rule's record and the evaluation env's kwargs, as
+                       ``--export`` writes it); absent while the base alone is deployed
+
+An accepted evaluation also writes a checkpoint of its policy (``checkpoints/model_<N>_steps.zip``,
+unless one of that step count exists), so ``--export`` and ``--resume`` find every accepted
+policy. The base's episodes are run once per training segment, at its first evaluation (one
+evaluation's time). The verdicts are those ``python -m train.validated_deployment RUN_DIR``
+computes afterwards from the same ``eval.jsonl`` (``tests/test_validated_deployment.py``).
 """
 
 from __future__ import annotations
@@ -66,6 +83,9 @@ from train.arguments import count
 
 #: The share of a run's evaluation episodes that validate by default (module docstring).
 DEFAULT_VALIDATION_SHARE = 0.7
+#: The files of the rule applied during training, in the run directory (module docstring).
+DEPLOYMENT_LOG = "deployment.jsonl"
+DEPLOYED = "deployed"
 #: The rule in words, recorded on an exported card (with its alpha).
 RULE = (
     "accept the checkpoint of an evaluation iff on the validation episodes it falls nowhere the base stood, "
@@ -182,6 +202,11 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alp
     }
 
 
+def default_validation_episodes(n_episodes: int) -> int:
+    """The default validation episodes of ``n_episodes`` >= 2 evaluation episodes: 70 %, in [1, n - 1]."""
+    return min(max(round(DEFAULT_VALIDATION_SHARE * n_episodes), 1), n_episodes - 1)
+
+
 def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, alpha: float = 0.05) -> dict:
     """``deployment`` for every run (its ``eval.jsonl`` and ``card.json``), the base run once per evaluation env."""
     from eval.learning_curves import read_eval_log
@@ -198,7 +223,7 @@ def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, 
         key = (card["env_id"], json.dumps(env_kwargs, sort_keys=True), seeds)
         if key not in bases:
             bases[key] = run_episodes(ZeroResidual(), make_env(card["env_id"], **env_kwargs), seeds)
-        v = round(DEFAULT_VALIDATION_SHARE * len(seeds)) if validation_episodes is None else validation_episodes
+        v = default_validation_episodes(len(seeds)) if validation_episodes is None else validation_episodes
         out[str(run_dir)] = deployment(rows, bases[key], v, alpha)
     return out
 
@@ -222,8 +247,6 @@ def write_curves(out: dict, curves_dir: str | Path) -> dict[str, list[Path]]:
 
 def export(out: dict, export_dir: str | Path) -> list[Path]:
     """Copy each run's finally deployed checkpoint, its statistics and the annotated card (module docstring)."""
-    from train.residual_vs_base import curve_env_kwargs
-
     written = []
     for run_dir, result in out.items():
         steps = result["finally_deployed_timesteps"]
@@ -241,25 +264,193 @@ def export(out: dict, export_dir: str | Path) -> list[Path]:
                 "(viscobal train --checkpoint-freq equal to --eval-freq)"
             )
         target = Path(export_dir) / _run_name(run_dir)
-        target.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(model, target / "model.zip")
-        if stats.is_file():
-            shutil.copyfile(stats, target / "vecnormalize.pkl")
-        training_env_kwargs = card["env_kwargs"]
-        card["env_kwargs"] = curve_env_kwargs(card)  # where it was validated
-        card["validated_deployment"] = {
-            "rule": RULE,
-            "source_run": str(run_dir),
-            "training_env_kwargs": training_env_kwargs,
-            "checkpoint_timesteps": steps,
-            "alpha": result["alpha"],
-            "validation_episodes": result["validation_episodes"],
-            "test_episodes": result["test_episodes"],
-            "command": "python -m train.validated_deployment " + " ".join(sys.argv[1:]),
-        }
-        (target / "card.json").write_text(json.dumps(card, indent=1) + "\n")
+        command = "python -m train.validated_deployment " + " ".join(sys.argv[1:])
+        record = _record(run_dir, steps, result["alpha"], result["validation_episodes"], result["test_episodes"])
+        _write_policy(target, model, stats, card, {**record, "command": command})
         written.append(target)
     return written
+
+
+def _record(run_dir, steps: int, alpha: float, validation_episodes: int, test_episodes: int) -> dict:
+    """The rule's record on a deployed policy's card (the command that chose it is added by the caller)."""
+    return {
+        "rule": RULE,
+        "source_run": str(run_dir),
+        "checkpoint_timesteps": steps,
+        "alpha": alpha,
+        "validation_episodes": validation_episodes,
+        "test_episodes": test_episodes,
+    }
+
+
+def _write_policy(target: Path, model: Path, stats: Path, card: dict, record: dict) -> None:
+    """Copy a checkpoint (``model``, VecNormalize ``stats`` if any) into ``target`` with the annotated ``card``.
+
+    The card's ``env_kwargs`` become the run's evaluation env's (where the policy was validated);
+    the training env's go into the record. The card is written last, so a policy directory with
+    a card is complete.
+    """
+    from train.residual_vs_base import curve_env_kwargs
+
+    target.mkdir(parents=True, exist_ok=True)
+    (target / "card.json").unlink(missing_ok=True)
+    shutil.copyfile(model, target / "model.zip")
+    (target / "vecnormalize.pkl").unlink(missing_ok=True)
+    if stats.is_file():
+        shutil.copyfile(stats, target / "vecnormalize.pkl")
+    card = dict(card)
+    training_env_kwargs = card["env_kwargs"]
+    card["env_kwargs"] = curve_env_kwargs(card)  # where it was validated
+    card["validated_deployment"] = {**record, "training_env_kwargs": training_env_kwargs}
+    (target / "card.json").write_text(json.dumps(card, indent=1) + "\n")
+
+
+def tracker_settings(n_episodes: int, validation_episodes: int | None = None, alpha: float = 0.05) -> dict:
+    """The settings of a ``DeploymentTracker`` (for a run's card): the rule, alpha, the split, its files."""
+    v = default_validation_episodes(n_episodes) if validation_episodes is None else validation_episodes
+    return {
+        "rule": RULE,
+        "alpha": alpha,
+        "validation_episodes": v,
+        "test_episodes": n_episodes - v,
+        "log": DEPLOYMENT_LOG,
+        "dir": DEPLOYED,
+    }
+
+
+class DeploymentTracker:
+    """The rule during training (module docstring): judge each evaluation as it comes, keep ``deployed/``.
+
+    Args:
+        run_dir: the run directory (its ``card.json`` is read when a policy is deployed).
+        make_env: builds the run's evaluation env (the base's episodes run in it).
+        n_episodes: evaluation episodes per evaluation (>= 2).
+        save_checkpoint: writes a checkpoint of the current policy unless one of that step count
+            exists; returns its (model, VecNormalize statistics) paths.
+        validation_episodes: the first V episodes validate (default ``default_validation_episodes``).
+        alpha: the return interval's 1 - alpha.
+    """
+
+    def __init__(
+        self, run_dir: Path, make_env, n_episodes: int, save_checkpoint, validation_episodes: int | None = None,
+        alpha: float = 0.05,
+    ) -> None:  # fmt: skip
+        if n_episodes < 2:
+            raise ValueError(f"n_episodes must be >= 2 evaluation episodes (validation and test), got {n_episodes}")
+        v = default_validation_episodes(n_episodes) if validation_episodes is None else validation_episodes
+        if not 1 <= v < n_episodes:
+            raise ValueError(f"validation_episodes must be in [1, {n_episodes - 1}], got {v}")
+        self.run_dir = Path(run_dir)
+        self.make_env = make_env
+        self.n_episodes = n_episodes
+        self.validation_episodes = v
+        self.alpha = alpha
+        self.save_checkpoint = save_checkpoint
+        self.log_path = self.run_dir / DEPLOYMENT_LOG
+        self.deployed_dir = self.run_dir / DEPLOYED
+        self._base: list[dict] | None = None
+        self._deployed: dict | None = None  # the eval row of the deployed policy; None: the base alone
+
+    def start(self, eval_rows: list[dict]) -> None:
+        """Start a segment whose evaluation log holds ``eval_rows`` (a fresh run: none).
+
+        Keeps the lines of ``deployment.jsonl`` of those evaluations (a resumed run restarts from
+        its newest checkpoint; later lines are dropped as their evaluations are) and brings
+        ``deployed/`` to the last accepted of them, from its checkpoint.
+
+        Raises:
+            FileNotFoundError: the checkpoint of the last accepted evaluation is gone.
+        """
+        kept = {row["timesteps"] for row in eval_rows}
+        lines = []
+        if self.log_path.is_file():
+            lines = [json.loads(line) for line in self.log_path.read_text().splitlines()]
+        lines = [line for line in lines if line["timesteps"] in kept]
+        self.log_path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+        steps = lines[-1]["deployed_timesteps"] if lines else None
+        by_steps = {row["timesteps"]: row for row in eval_rows}
+        self._deployed = None if steps is None else by_steps[steps]
+        if steps is None:
+            shutil.rmtree(self.deployed_dir, ignore_errors=True)
+            return
+        card_path = self.deployed_dir / "card.json"
+        if card_path.is_file():
+            if json.loads(card_path.read_text())["validated_deployment"]["checkpoint_timesteps"] == steps:
+                return
+        model = self.run_dir / "checkpoints" / f"model_{steps}_steps.zip"
+        if not model.is_file():
+            raise FileNotFoundError(
+                f"{str(model)!r} does not exist: it is the policy {DEPLOYMENT_LOG} deploys; restore it, or start "
+                "the run anew without --resume"
+            )
+        self._deploy(model, model.with_name(f"model_vecnormalize_{steps}_steps.pkl"), steps)
+
+    def _deploy(self, model: Path, stats: Path, steps: int) -> None:
+        card = json.loads((self.run_dir / "card.json").read_text())
+        test = self.n_episodes - self.validation_episodes
+        record = _record(self.run_dir, steps, self.alpha, self.validation_episodes, test)
+        _write_policy(self.deployed_dir, model, stats, card, {**record, "command": card.get("command")})
+
+    def _base_episodes(self, seeds: list[int]) -> list[dict]:
+        from train.callbacks import run_episodes
+        from train.residual_vs_base import ZeroResidual
+
+        if self._base is None or [e["seed"] for e in self._base] != seeds:
+            env = self.make_env()
+            try:
+                self._base = run_episodes(ZeroResidual(), env, seeds)
+            finally:
+                env.close()
+        return self._base
+
+    def observe(self, row: dict) -> dict[str, float]:
+        """``update`` with ``row``; the scalars a ``CostEvalCallback`` records with the evaluation.
+
+        ``deploy/accepted`` (1 or 0), ``deploy/deployed_timesteps`` (-1: the base alone) and
+        ``deploy/test_return_minus_base``: the deployed policy's mean return on the test episodes
+        minus the base's.
+        """
+        line = self.update(row)
+        test = line["deployed_test"]["return_difference"]["mean"]
+        deployed = line["deployed_timesteps"]
+        return {
+            "deploy/accepted": float(line["validation"]["accepted"]),
+            "deploy/deployed_timesteps": -1.0 if deployed is None else float(deployed),
+            "deploy/test_return_minus_base": float(test),
+        }
+
+    def update(self, row: dict) -> dict:
+        """Judge the evaluation ``row`` (an ``eval.jsonl`` row); deploy its policy if accepted.
+
+        Returns the line appended to ``deployment.jsonl``.
+        """
+        episodes = row["episodes"]
+        base = self._base_episodes([e["seed"] for e in episodes])
+        val, test = slice(0, self.validation_episodes), slice(self.validation_episodes, len(base))
+        verdict = judge(base[val], episodes[val], self.alpha)
+        if verdict["accepted"]:
+            model, stats = self.save_checkpoint()
+            self._deploy(model, stats, row["timesteps"])
+            self._deployed = row
+        deployed = self._deployed
+        line = {
+            "timesteps": row["timesteps"],
+            "validation": verdict,
+            "deployed_timesteps": None if deployed is None else deployed["timesteps"],
+            "deployed_test": against_base(base[test], base[test] if deployed is None else deployed["episodes"][test]),
+        }
+        with self.log_path.open("a") as f:
+            f.write(json.dumps(line) + "\n")
+        low = verdict["return_difference"]["low"]
+        what = "the base alone" if deployed is None else f"the policy of {deployed['timesteps']} steps"
+        print(
+            f"deployment at {row['timesteps']} steps: candidate {'accepted' if verdict['accepted'] else 'refused'} "
+            f"(validation: return interval low {low if low is None else f'{low:+.2f}'}, "
+            f"{verdict['falls_where_base_stood']} falls added, "
+            f"{verdict['higher_cost_where_both_stood']} costs raised); deployed: {what}",
+            flush=True,
+        )
+        return line
 
 
 def _print(out: dict) -> None:
