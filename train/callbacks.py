@@ -430,3 +430,13 @@ class DueEvery:
 def checkpoint_steps(path: Path) -> int:
     """N of a checkpoint file ``model_[<kind>_]<N>_steps.<ext>``."""
     return int(path.name.rsplit("_steps", 1)[0].rsplit("_", 1)[1])
+
+
+def checkpoint_files(directory: Path, steps: int) -> tuple[Path, Path, Path]:
+    """The (model, VecNormalize statistics, replay buffer) files ``RunCheckpointCallback`` writes at ``steps``."""
+    directory = Path(directory)
+    return (
+        directory / f"model_{steps}_steps.zip",
+        directory / f"model_vecnormalize_{steps}_steps.pkl",
+        directory / f"model_replay_buffer_{steps}_steps.pkl",
+    )

@@ -442,7 +442,7 @@ def _build_model(plan: Plan, venv):
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from train.callbacks import checkpoint_steps
+    from train.callbacks import checkpoint_files, checkpoint_steps
 
     algorithm = plan.algorithm.sb3()
     hp = plan.hyperparams
@@ -453,14 +453,12 @@ def _build_model(plan: Plan, venv):
         # seed=: SB3 calls set_random_seed(seed) (Python, NumPy, torch) before building the policy
         model = algorithm(env=venv, seed=plan.config.seed, device="cpu", verbose=0, **hp.model_kwargs)
     else:
-        steps = checkpoint_steps(plan.checkpoint)
+        _, stats, buffer = checkpoint_files(plan.checkpoint.parent, checkpoint_steps(plan.checkpoint))
         if hp.normalize is not None:
-            stats = plan.checkpoint.with_name(f"model_vecnormalize_{steps}_steps.pkl")
             if not stats.is_file():
                 raise ConfigError(f"--resume: {str(stats)!r} (the statistics of {plan.checkpoint.name}) is missing")
             venv = VecNormalize.load(str(stats), venv)
         model = algorithm.load(plan.checkpoint, env=venv, device="cpu")
-        buffer = plan.checkpoint.with_name(f"model_replay_buffer_{steps}_steps.pkl")
         if hasattr(model, "replay_buffer") and buffer.is_file():
             model.load_replay_buffer(buffer)
         generators = int(np.random.SeedSequence([plan.config.seed, plan.segment]).generate_state(1)[0])  # 32 bits
@@ -488,7 +486,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
     Raises:
         KeyboardInterrupt: after saving a checkpoint and the card (status "interrupted").
     """
-    from train.callbacks import CostEvalCallback, RunCheckpointCallback, checkpoint_steps
+    from train.callbacks import CostEvalCallback, RunCheckpointCallback, checkpoint_files, checkpoint_steps
 
     configure_torch(plan.config.torch_threads)
     run_dir = plan.config.run_dir
@@ -519,11 +517,10 @@ def train_run(plan: Plan) -> dict[str, Any]:
     if deploys(plan):
 
         def checkpoint_now() -> tuple[Path, Path]:
-            n = model.num_timesteps
-            path = run_dir / CHECKPOINTS / f"model_{n}_steps.zip"
+            path, stats, _ = checkpoint_files(run_dir / CHECKPOINTS, model.num_timesteps)
             if not path.is_file():
                 checkpoints.save()
-            return path, path.with_name(f"model_vecnormalize_{n}_steps.pkl")
+            return path, stats
 
         from eval.learning_curves import read_eval_log
 

@@ -143,6 +143,21 @@ def against_base(base: list[dict], episodes: list[dict]) -> dict:
     }
 
 
+def rule_step(base: list[dict], row: dict, deployed: dict | None, validation_episodes: int, alpha: float = 0.05):
+    """One evaluation under the rule: the candidate of ``row`` judged on the first ``validation_episodes``.
+
+    ``deployed`` is the eval row of the policy deployed before it (None: the base alone). Returns
+    (the validation verdict, the deployed row after it, the deployed policy against the base on
+    the test episodes). ``deployment`` and ``DeploymentTracker`` both take this step.
+    """
+    val, test = slice(0, validation_episodes), slice(validation_episodes, len(base))
+    verdict = judge(base[val], row["episodes"][val], alpha)
+    if verdict["accepted"]:
+        deployed = row
+    deployed_test = against_base(base[test], base[test] if deployed is None else deployed["episodes"][test])
+    return verdict, deployed, deployed_test
+
+
 def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alpha: float = 0.05) -> dict:
     """The rule along one run: ``rows`` its ``eval.jsonl`` rows, ``base`` the base's episodes (same seeds).
 
@@ -159,22 +174,19 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alp
             f"got {validation_episodes}"
         )
     seeds = [e["seed"] for e in base]
-    val, test = slice(0, validation_episodes), slice(validation_episodes, n)
+    test = slice(validation_episodes, n)
     evaluations, deployed = [], None
     for row in rows:
         episodes = row["episodes"]
         if [e["seed"] for e in episodes] != seeds:
             raise ValueError(f"the evaluation at {row['timesteps']} steps ran other episodes than the base's")
-        verdict = judge(base[val], episodes[val], alpha)
-        if verdict["accepted"]:
-            deployed = row
-        deployed_test = base[test] if deployed is None else deployed["episodes"][test]
+        verdict, deployed, deployed_test = rule_step(base, row, deployed, validation_episodes, alpha)
         evaluations.append(
             {
                 "timesteps": row["timesteps"],
                 "validation": verdict,
                 "deployed_timesteps": None if deployed is None else deployed["timesteps"],
-                "deployed_test": against_base(base[test], deployed_test),
+                "deployed_test": deployed_test,
                 "candidate_test": against_base(base[test], episodes[test]),
             }
         )
@@ -247,6 +259,8 @@ def write_curves(out: dict, curves_dir: str | Path) -> dict[str, list[Path]]:
 
 def export(out: dict, export_dir: str | Path) -> list[Path]:
     """Copy each run's finally deployed checkpoint, its statistics and the annotated card (module docstring)."""
+    from train.callbacks import checkpoint_files
+
     written = []
     for run_dir, result in out.items():
         steps = result["finally_deployed_timesteps"]
@@ -254,8 +268,7 @@ def export(out: dict, export_dir: str | Path) -> list[Path]:
             print(f"{run_dir}: no checkpoint was accepted; the deployed policy is the base alone (nothing exported)")
             continue
         card = json.loads((Path(run_dir) / "card.json").read_text())
-        source = Path(run_dir) / "checkpoints"
-        model, stats = source / f"model_{steps}_steps.zip", source / f"model_vecnormalize_{steps}_steps.pkl"
+        model, stats, _ = checkpoint_files(Path(run_dir) / "checkpoints", steps)
         if not model.is_file() and steps == card.get("total_timesteps"):  # the last evaluation: the final model
             model, stats = Path(run_dir) / "model.zip", Path(run_dir) / "vecnormalize.pkl"
         if not model.is_file():
@@ -337,12 +350,12 @@ class DeploymentTracker:
     ) -> None:  # fmt: skip
         if n_episodes < 2:
             raise ValueError(f"n_episodes must be >= 2 evaluation episodes (validation and test), got {n_episodes}")
-        v = default_validation_episodes(n_episodes) if validation_episodes is None else validation_episodes
+        self.settings = tracker_settings(n_episodes, validation_episodes, alpha)
+        v = self.settings["validation_episodes"]
         if not 1 <= v < n_episodes:
             raise ValueError(f"validation_episodes must be in [1, {n_episodes - 1}], got {v}")
         self.run_dir = Path(run_dir)
         self.make_env = make_env
-        self.n_episodes = n_episodes
         self.validation_episodes = v
         self.alpha = alpha
         self.save_checkpoint = save_checkpoint
@@ -377,18 +390,19 @@ class DeploymentTracker:
         if card_path.is_file():
             if json.loads(card_path.read_text())["validated_deployment"]["checkpoint_timesteps"] == steps:
                 return
-        model = self.run_dir / "checkpoints" / f"model_{steps}_steps.zip"
+        from train.callbacks import checkpoint_files
+
+        model, stats, _ = checkpoint_files(self.run_dir / "checkpoints", steps)
         if not model.is_file():
             raise FileNotFoundError(
                 f"{str(model)!r} does not exist: it is the policy {DEPLOYMENT_LOG} deploys; restore it, or start "
                 "the run anew without --resume"
             )
-        self._deploy(model, model.with_name(f"model_vecnormalize_{steps}_steps.pkl"), steps)
+        self._deploy(model, stats, steps)
 
     def _deploy(self, model: Path, stats: Path, steps: int) -> None:
         card = json.loads((self.run_dir / "card.json").read_text())
-        test = self.n_episodes - self.validation_episodes
-        record = _record(self.run_dir, steps, self.alpha, self.validation_episodes, test)
+        record = _record(self.run_dir, steps, self.alpha, self.validation_episodes, self.settings["test_episodes"])
         _write_policy(self.deployed_dir, model, stats, card, {**record, "command": card.get("command")})
 
     def _base_episodes(self, seeds: list[int]) -> list[dict]:
@@ -424,20 +438,17 @@ class DeploymentTracker:
 
         Returns the line appended to ``deployment.jsonl``.
         """
-        episodes = row["episodes"]
-        base = self._base_episodes([e["seed"] for e in episodes])
-        val, test = slice(0, self.validation_episodes), slice(self.validation_episodes, len(base))
-        verdict = judge(base[val], episodes[val], self.alpha)
+        base = self._base_episodes([e["seed"] for e in row["episodes"]])
+        verdict, deployed, deployed_test = rule_step(base, row, self._deployed, self.validation_episodes, self.alpha)
         if verdict["accepted"]:
             model, stats = self.save_checkpoint()
             self._deploy(model, stats, row["timesteps"])
-            self._deployed = row
-        deployed = self._deployed
+        self._deployed = deployed
         line = {
             "timesteps": row["timesteps"],
             "validation": verdict,
             "deployed_timesteps": None if deployed is None else deployed["timesteps"],
-            "deployed_test": against_base(base[test], base[test] if deployed is None else deployed["episodes"][test]),
+            "deployed_test": deployed_test,
         }
         with self.log_path.open("a") as f:
             f.write(json.dumps(line) + "\n")

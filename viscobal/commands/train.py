@@ -194,8 +194,9 @@ def _summary(card: dict[str, Any]) -> str:
     line = f"{line}, {card['status']}"
     deployment = card.get("deployment")  # a residual run: the validated deployment's latest verdict
     log = Path(card["run_dir"]) / deployment["log"] if deployment else None
-    if log is not None and log.is_file() and log.read_text().strip():
-        steps = json.loads(log.read_text().splitlines()[-1])["deployed_timesteps"]
+    lines = log.read_text().splitlines() if log is not None and log.is_file() else []
+    if lines:
+        steps = json.loads(lines[-1])["deployed_timesteps"]
         what = "the base alone" if steps is None else f"the policy of {steps} steps in {deployment['dir']}/"
         line = f"{line}; deployed: {what}"
     return line
