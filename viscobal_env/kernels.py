@@ -63,13 +63,6 @@ N_POINTS = 7
 POINT_STRIDE = 18
 TERMS_SIZE = OFF_SCRATCH + N_POINTS * POINT_STRIDE
 
-# Columns of v that move each body (base, r-thigh, r-shank, l-thigh, l-shank): the sparsity of
-# the body Jacobians, used to skip structural zeros when accumulating M and h.
-_BODY_COLS = np.array(
-    [[0, 1, 2, 0, 0], [0, 1, 2, 3, 0], [0, 1, 2, 3, 4], [0, 1, 2, 5, 0], [0, 1, 2, 5, 6]], dtype=np.int64
-)
-_BODY_NCOLS = np.array([3, 4, 5, 4, 5], dtype=np.int64)
-
 # ---- simulator parameter vector ---------------------------------------------------------------
 S_KY, S_KZ, S_BY, S_BZ, S_MU = 0, 1, 2, 3, 4
 S_DT, S_NSUB, S_FILTER_TAU = 5, 6, 7
@@ -171,6 +164,40 @@ def _point(p, q, v, leg, ct, st, on_shank, ly, lz, out):
     out[17] = dz
 
 
+@kernel(inline="always")
+def _add_body(terms, sc, o, m, inertia, g, hip_v, shank):
+    """Add one body's terms to M and h: m J^T J + I j^T j and m J^T (d + (0, g)).
+
+    The body's COM point block starts at ``sc[o]`` (``_point`` layout). Its Jacobian is
+    non-zero in columns 0, 1, 2 (the base), then ``hip_v`` (its hip; -1 for the base) and, for a
+    shank, ``hip_v + 1`` (its knee); only those products are formed. ``inline="always"``: the
+    call sites pass constants, so the compiler unrolls the loops over known columns (about 1.7x
+    faster than one loop over a column table, with the same operations in the same order, so
+    the same bits).
+    """
+    gy = sc[o + 16]
+    gz = sc[o + 17] + g
+    ncols = 5 if shank else (4 if hip_v > 0 else 3)
+    for a in range(ncols):
+        i = a if a < 3 else hip_v + a - 3
+        jyi = sc[o + 2 + i]
+        jzi = sc[o + 9 + i]
+        terms[OFF_H + i] += m * (jyi * gy + jzi * gz)
+        # M is symmetric: each product once (the columns ascend, so j < i), written to both
+        # halves (the same bits as computing M[j, i] on its own: products commute exactly)
+        for b in range(a):
+            j = b if b < 3 else hip_v + b - 3
+            mij = m * (jyi * sc[o + 2 + j] + jzi * sc[o + 9 + j])
+            terms[OFF_M + 7 * i + j] += mij
+            terms[OFF_M + 7 * j + i] += mij
+        terms[OFF_M + 8 * i] += m * (jyi * jyi + jzi * jzi)
+    terms[OFF_M + 7 * 2 + 2] += inertia
+    if hip_v > 0:
+        terms[OFF_M + 7 * 2 + hip_v] += inertia
+        terms[OFF_M + 7 * hip_v + 2] += inertia
+        terms[OFF_M + 7 * hip_v + hip_v] += inertia
+
+
 @kernel
 def rigid_body_terms(p, q, v, full, terms):
     """Fill ``terms`` with M, h, contact kinematics and (if ``full``) CoM and momentum terms.
@@ -205,41 +232,11 @@ def rigid_body_terms(p, q, v, full, terms):
 
     for k in range(OFF_M, OFF_H + 7):
         terms[k] = 0.0
-    for b in range(5):
-        if b == 0:
-            m = p[P_BASE_M]
-            inertia = p[P_BASE_I]
-            hip_v = -1
-        elif b == 1 or b == 3:
-            m = p[P_THIGH_M]
-            inertia = p[P_THIGH_I]
-            hip_v = 3 if b == 1 else 5
-        else:
-            m = p[P_SHANK_M]
-            inertia = p[P_SHANK_I]
-            hip_v = 3 if b == 2 else 5
-        o = b * POINT_STRIDE
-        gy = sc[o + 16]
-        gz = sc[o + 17] + g
-        ncols = _BODY_NCOLS[b]
-        for a in range(ncols):
-            i = _BODY_COLS[b, a]
-            jyi = sc[o + 2 + i]
-            jzi = sc[o + 9 + i]
-            terms[OFF_H + i] += m * (jyi * gy + jzi * gz)
-            # M is symmetric: each product once (the columns ascend, so j <= i), written to both
-            # halves (the same bits as computing M[j, i] on its own: products commute exactly)
-            for bb in range(a):
-                j = _BODY_COLS[b, bb]
-                mij = m * (jyi * sc[o + 2 + j] + jzi * sc[o + 9 + j])
-                terms[OFF_M + 7 * i + j] += mij
-                terms[OFF_M + 7 * j + i] += mij
-            terms[OFF_M + 8 * i] += m * (jyi * jyi + jzi * jzi)
-        terms[OFF_M + 7 * 2 + 2] += inertia
-        if hip_v > 0:
-            terms[OFF_M + 7 * 2 + hip_v] += inertia
-            terms[OFF_M + 7 * hip_v + 2] += inertia
-            terms[OFF_M + 7 * hip_v + hip_v] += inertia
+    _add_body(terms, sc, 0, p[P_BASE_M], p[P_BASE_I], g, -1, False)
+    _add_body(terms, sc, POINT_STRIDE, p[P_THIGH_M], p[P_THIGH_I], g, 3, False)
+    _add_body(terms, sc, 2 * POINT_STRIDE, p[P_SHANK_M], p[P_SHANK_I], g, 3, True)
+    _add_body(terms, sc, 3 * POINT_STRIDE, p[P_THIGH_M], p[P_THIGH_I], g, 5, False)
+    _add_body(terms, sc, 4 * POINT_STRIDE, p[P_SHANK_M], p[P_SHANK_I], g, 5, True)
 
     # contact points: rows (L y, L z, R y, R z); point 6 is the left ankle, 5 the right.
     for foot in range(2):
@@ -340,7 +337,7 @@ def integrate_configuration(q, dq, q_out):
         q_out[4 + j] = q[4 + j] + dq[3 + j]
 
 
-@kernel
+@kernel(inline="always")
 def cholesky_solve(A, b, chol, x):
     """Solve A x = b for a 7x7 symmetric positive-definite A (``chol`` is a 49-entry scratch).
 
