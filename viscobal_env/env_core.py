@@ -239,7 +239,7 @@ class RobotBatch:
         if f.noise:
             w[ek.W_NOISY] = 1.0
             w[ek.W_NOISE : ek.W_NOISE + ek.NOISE_PARAMS_SIZE] = noise_parameters(f.noise_scale, config.stiffness)
-        inertia = np.diag(self.model.terms(sim.q, np.zeros(7)).M)[3:]
+        inertia = np.diag(sim.terms.M)[3:]  # M depends on q only: the reset's terms at (q, v) hold it
         reset_action_state(w[ek.W_ACTION : ek.W_ACTION + ACTION_STATE_SIZE], sim.static_torques(), sim.q[4:], inertia)
         self.factors[i] = f
         if f.noise:

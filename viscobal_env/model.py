@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from viscobal_env import kernels as k
-from viscobal_env.robot import NQ, NU, NV, BipedParams
+from viscobal_env.robot import NQ, NU, NV, BipedParams, reference_configuration
 from viscobal_env.validation import as_vector
 
 
@@ -106,6 +106,18 @@ class BipedModel:
         self.gravity = self.params.gravity
         #: Selection matrix S (4 x 7): actuated joints are v[3:7].
         self.S = np.hstack([np.zeros((4, 3)), np.eye(4)])
+        self._reference_feet: np.ndarray | None = None
+
+    @property
+    def reference_foot_positions(self) -> np.ndarray:
+        """The ankles (L y, L z, R y, R z) [m] at ``reference_configuration()``, a copy.
+
+        The contact springs' rest points; computed on first use and kept (every simulator of
+        this model and every reset of the env read it).
+        """
+        if self._reference_feet is None:
+            self._reference_feet = self.terms(reference_configuration(), np.zeros(NV)).foot_pos.copy()
+        return self._reference_feet.copy()
 
     def compute(self, q: np.ndarray, v: np.ndarray, out: ModelTerms, full: bool = True) -> ModelTerms:
         """Fill ``out`` with the terms at (q, v); no checks (hot path, arrays must be float64).

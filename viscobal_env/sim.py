@@ -25,7 +25,7 @@ from viscobal_env import kernels as k
 from viscobal_env.config import INTEGRATORS, SimConfig
 from viscobal_env.errors import DimensionError, SimulationDiverged
 from viscobal_env.model import BipedModel, ModelTerms
-from viscobal_env.robot import NQ, NV, STUDY_Q0, STUDY_V0, reference_configuration
+from viscobal_env.robot import NQ, NV, STUDY_Q0, STUDY_V0
 from viscobal_env.validation import as_vector
 
 _STATUS_TEXT = {
@@ -111,7 +111,7 @@ class Simulator:
         self._x = np.zeros(k.STATE_SIZE)
         self._make_views()
         self.terms = ModelTerms()
-        self.rest_positions = self.model.terms(reference_configuration(), np.zeros(NV)).foot_pos.copy()
+        self.rest_positions = self.model.reference_foot_positions
         self.time = 0.0
         self.steps = 0
         self.diverged = False
