@@ -112,11 +112,13 @@ def test_resume_continues_the_timestep_count(ppo_run, tmp_path, capsys):
     assert "n_envs = 4 differs from the run's card (2)" in capsys.readouterr().err
     assert _train(out, *TINY_PPO, timesteps=3072) == 2
     assert "already holds a run: pass --resume" in capsys.readouterr().err
+    assert _train(out, "--resume", "--eval-episodes", "3", "--no-progress-bar", timesteps=3072) == 2
+    assert "eval_episodes = 3 differs from the run's card (2)" in capsys.readouterr().err
 
-    assert (
-        _train(out, "--resume", "--eval-freq", "1024", "--eval-episodes", "2", "--no-progress-bar", timesteps=3072) == 0
-    )
+    assert _train(out, "--resume", "--no-progress-bar", timesteps=3072) == 0  # the card's evaluation settings
     card = json.loads((run_dir / "card.json").read_text())
+    assert card["settings"]["eval_freq"] == card["eval"]["freq"] == 1024 and card["eval"]["episodes"] == 2
+    assert all(len(row["episodes"]) == 2 for row in _eval_rows(run_dir))
     assert card["total_timesteps"] == 3072 and card["env_kwargs"] == {"max_episode_steps": EPISODE_STEPS}
     assert [(s["start_timesteps"], s["end_timesteps"]) for s in card["segments"]] == [(0, 2048), (2048, 3072)]
     assert card["segments"][1]["from_checkpoint"] == "model_2048_steps.zip"
@@ -125,6 +127,38 @@ def test_resume_continues_the_timestep_count(ppo_run, tmp_path, capsys):
     assert load_agent(run_dir).model.num_timesteps == 3072
     assert main(["train", "ppo", "--out", str(out), "--resume", "--no-progress-bar"]) == 0  # up to the card's target
     assert "already at 3072 >= 3072 timesteps; nothing to do" in capsys.readouterr().out
+
+
+def test_resume_of_a_card_without_recorded_evaluation_settings_takes_those_in_effect(ppo_run, tmp_path):
+    from train.run import RunConfig, plan
+
+    out = tmp_path / "copy"
+    shutil.copytree(ppo_run.parents[1], out)
+    card_path = out / "ppo" / "seed-0" / "card.json"
+    card = json.loads(card_path.read_text())  # as written before eval_* and deploy_* were settings
+    card["settings"] = {k: v for k, v in card["settings"].items() if not k.startswith(("eval_", "deploy_"))}
+    card_path.write_text(json.dumps(card))
+    resumed = plan(RunConfig("ppo", 0, out, timesteps=4096, resume=True))
+    assert (resumed.eval_freq, resumed.eval_episodes, resumed.deployment) == (1024, 2, None)
+    assert resumed.eval_overrides == {}
+    with pytest.raises(ConfigError, match=r"eval_freq = 512 differs from the run's card \(1024\)"):
+        plan(RunConfig("ppo", 0, out, timesteps=4096, eval_freq=512, resume=True))
+
+
+@pytest.mark.parametrize(
+    ("algo", "args", "message"),
+    [
+        ("ppo", ["--deploy-alpha", "0.01"], "deploy_alpha must be left out: the validated deployment applies to"),
+        ("residual-ppo", ["--eval-episodes", "1", "--deploy-validation-episodes", "1"], "with eval_episodes 1"),
+        ("residual-ppo", ["--deploy-alpha", "1.5"], "deploy_alpha must be in (0, 1) (the return interval's"),
+        ("residual-ppo", ["--eval-episodes", "10", "--deploy-validation-episodes", "10"],
+         "deploy_validation_episodes must be in [1, 9] (of the 10 evaluation episodes"),
+    ],
+)  # fmt: skip
+def test_the_deployment_settings_are_checked_before_training(tmp_path, capsys, algo, args, message):
+    assert _train(tmp_path, *args, algo=algo) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / algo).exists()
 
 
 def test_same_seed_same_run_other_seed_other_run(ppo_run, tmp_path):

@@ -138,15 +138,18 @@ def test_the_rule_applied_during_training_gives_the_analysis_made_afterwards(tmp
         "train", "residual-ppo", "--timesteps", "2048", "--out", str(tmp_path), "--n-envs", "2",
         "--params", "n_steps=512", "batch_size=256", "n_epochs=1", "--env-kwargs", "max_episode_steps=30",
         "--eval-freq", "1024", "--checkpoint-freq", "0", "--eval-episodes", "6", "--no-progress-bar",
+        "--deploy-validation-episodes", "3", "--deploy-alpha", "0.2",
     ]) == 0  # fmt: skip
     run_dir = tmp_path / "residual-ppo" / "seed-0"
     card = json.loads((run_dir / "card.json").read_text())
-    assert card["deployment"]["validation_episodes"] == 4 and card["deployment"]["test_episodes"] == 2
+    assert card["deployment"]["validation_episodes"] == 3 and card["deployment"]["test_episodes"] == 3
+    assert card["deployment"]["alpha"] == card["settings"]["deploy_alpha"] == 0.2
+    assert "--deploy-alpha 0.2 --deploy-validation-episodes 3" in card["command"]
     lines = _deployment_log(run_dir)
-    out = vd.analyse([run_dir])[str(run_dir)]
+    out = vd.analyse([run_dir], validation_episodes=3, alpha=0.2)[str(run_dir)]
     assert [line["timesteps"] for line in lines] == [e["timesteps"] for e in out["evaluations"]] == [0, 1024, 2048]
     for line, e in zip(lines, out["evaluations"], strict=True):
-        assert line["validation"] == e["validation"]
+        assert line["validation"] == e["validation"] and e["validation"]["return_difference"]["n"] == 3
         assert line["deployed_timesteps"] == e["deployed_timesteps"] and line["deployed_test"] == e["deployed_test"]
 
 

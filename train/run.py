@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from train.hyperparameters import ALGORITHMS, Algorithm, Hyperparams, describe, load_hyperparams
-from train.validated_deployment import DeploymentTracker, tracker_settings
+from train.validated_deployment import DEFAULT_ALPHA, DeploymentTracker, tracker_settings
 from viscobal_env import RESIDUAL_ENV_ID
 from viscobal_env.errors import ConfigError
 
@@ -69,8 +69,15 @@ BATCHED_ENV_IDS = ("VisoElasticBalance-v0", "ViscoElasticBalance-v0")
 MAX_SEED = 2**30 - 1
 #: Most training envs and resumed segments a run may have (each indexes 16 bits of the env seed).
 MAX_ENVS = MAX_SEGMENTS = 2**16 - 1
-#: The settings a resumed run must share with its card (those left out are taken from it).
-RESUME_SETTINGS = ("env_kwargs", "eval_env_kwargs", "n_envs", "hyperparams_file", "params")
+#: Evaluation defaults of a fresh run (a resumed run keeps its card's).
+DEFAULT_EVAL_FREQ = 100_000
+DEFAULT_EVAL_EPISODES = 5
+#: The settings a resumed run must share with its card (those left out are taken from it): what
+#: decides the trained weights, the learning curve and the validated deployment's verdicts.
+RESUME_SETTINGS = (
+    "env_kwargs", "eval_env_kwargs", "n_envs", "hyperparams_file", "params", "eval_freq", "eval_episodes",
+    "deploy_alpha", "deploy_validation_episodes",
+)  # fmt: skip
 
 
 def configure_torch(threads: int) -> None:
@@ -110,7 +117,11 @@ class RunConfig:
         n_envs: training envs.
         hyperparams: a zoo-format YAML file; None for the shipped one.
         params: entry keys overridden (``--params``).
-        eval_freq, eval_episodes: evaluation every eval_freq total steps (0: start and end only).
+        eval_freq, eval_episodes: evaluation every eval_freq total steps (0: start and end only)
+            on eval_episodes episodes; None: ``DEFAULT_EVAL_FREQ``, ``DEFAULT_EVAL_EPISODES``.
+        deploy_alpha, deploy_validation_episodes: the validated deployment's alpha and
+            validation split (a residual run with >= 2 evaluation episodes only); None: the
+            defaults of ``train.validated_deployment`` (0.05, 70 % of the episodes).
         checkpoint_freq: checkpoint every so many total steps (0: only at the end).
         vec_env: "auto", "batched", "dummy" or "subproc" (module docstring).
         torch_threads: ``torch.set_num_threads`` of the run.
@@ -127,8 +138,10 @@ class RunConfig:
     n_envs: int | None = None
     hyperparams: Path | None = None
     params: dict[str, Any] | None = None
-    eval_freq: int = 100_000
-    eval_episodes: int = 5
+    eval_freq: int | None = None
+    eval_episodes: int | None = None
+    deploy_alpha: float | None = None
+    deploy_validation_episodes: int | None = None
     checkpoint_freq: int = 500_000
     vec_env: str = "auto"
     torch_threads: int = 1
@@ -154,6 +167,9 @@ class Plan:
     params: dict[str, Any]
     n_envs: int
     timesteps: int
+    eval_freq: int
+    eval_episodes: int
+    deployment: dict[str, Any] | None = None  # the validated deployment's settings (tracker_settings), if it applies
     card: dict[str, Any] | None = None  # the card of the run being resumed
     checkpoint: Path | None = None  # its newest checkpoint
     segment: int = 0
@@ -212,13 +228,17 @@ def plan(config: RunConfig) -> Plan:
         "n_envs": config.n_envs,
         "hyperparams_file": None if config.hyperparams is None else str(Path(config.hyperparams).resolve()),
         "params": config.params,
+        "eval_freq": config.eval_freq,
+        "eval_episodes": config.eval_episodes,
+        "deploy_alpha": config.deploy_alpha,
+        "deploy_validation_episodes": config.deploy_validation_episodes,
     }
     card = checkpoint = None
     segment = 0
     if config.resume:
         card, checkpoint, segment = _resumed_settings(config)
         for key in RESUME_SETTINGS:
-            recorded = card["settings"].get(key)  # cards before eval_env_kwargs existed lack that key
+            recorded = _recorded_setting(card, key)
             if given[key] is None:
                 given[key] = recorded
             elif given[key] != recorded:
@@ -247,6 +267,15 @@ def plan(config: RunConfig) -> Plan:
         timesteps = hp.n_timesteps if card is None else card["target_timesteps"]
     if timesteps < 1:
         raise ConfigError(f"timesteps must be >= 1, got {timesteps}")
+    eval_freq = DEFAULT_EVAL_FREQ if given["eval_freq"] is None else given["eval_freq"]
+    eval_episodes = DEFAULT_EVAL_EPISODES if given["eval_episodes"] is None else given["eval_episodes"]
+    if eval_freq < 0:
+        raise ConfigError(f"eval_freq must be >= 0 total env steps, got {eval_freq}")
+    if eval_episodes < 1:
+        raise ConfigError(f"eval_episodes must be >= 1, got {eval_episodes}")
+    deployment = _deployment_settings(
+        algorithm.env_id, eval_episodes, given["deploy_alpha"], given["deploy_validation_episodes"]
+    )
     return Plan(
         config=config,
         algorithm=algorithm,
@@ -257,10 +286,51 @@ def plan(config: RunConfig) -> Plan:
         params=params,
         n_envs=n_envs,
         timesteps=timesteps,
+        eval_freq=eval_freq,
+        eval_episodes=eval_episodes,
+        deployment=deployment,
         card=card,
         checkpoint=checkpoint,
         segment=segment,
     )
+
+
+def _recorded_setting(card: dict[str, Any], key: str) -> Any:
+    """Setting ``key`` of a run's card; cards written before a setting was recorded give its value in effect."""
+    settings = card["settings"]
+    if key in settings or key == "eval_env_kwargs":  # cards before eval_env_kwargs existed: no override
+        return settings.get(key)
+    if key in ("eval_freq", "eval_episodes"):
+        return card["eval"]["freq" if key == "eval_freq" else "episodes"]
+    deployment = card.get("deployment")  # deploy_alpha, deploy_validation_episodes
+    if deployment is None:
+        return None
+    return deployment["alpha" if key == "deploy_alpha" else "validation_episodes"]
+
+
+def _deployment_settings(env_id: str, eval_episodes: int, alpha: float | None, validation_episodes: int | None):
+    """The validated deployment's settings (``tracker_settings``) for a residual run with >= 2 evaluation episodes.
+
+    None for any other run, which may not set them. Raises ConfigError for alpha outside (0, 1)
+    or a validation split outside [1, eval_episodes - 1].
+    """
+    if env_id != RESIDUAL_ENV_ID or eval_episodes < 2:
+        given = [name for name, value in (("deploy_alpha", alpha), ("deploy_validation_episodes", validation_episodes))
+                 if value is not None]  # fmt: skip
+        if given:
+            raise ConfigError(
+                f"{', '.join(given)} must be left out: the validated deployment applies to residual runs "
+                f"({RESIDUAL_ENV_ID}) with eval_episodes >= 2, got {env_id} with eval_episodes {eval_episodes}"
+            )
+        return None
+    if alpha is not None and not 0.0 < alpha < 1.0:
+        raise ConfigError(f"deploy_alpha must be in (0, 1) (the return interval's 1 - alpha), got {alpha!r}")
+    if validation_episodes is not None and not 1 <= validation_episodes <= eval_episodes - 1:
+        raise ConfigError(
+            f"deploy_validation_episodes must be in [1, {eval_episodes - 1}] (of the {eval_episodes} evaluation "
+            f"episodes; the rest are the test episodes), got {validation_episodes}"
+        )
+    return tracker_settings(eval_episodes, validation_episodes, DEFAULT_ALPHA if alpha is None else alpha)
 
 
 def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any], flag: str = "--env-kwargs") -> None:
@@ -412,6 +482,10 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
             "n_envs": plan.n_envs,
             "hyperparams_file": None if plan.hyperparams_file is None else str(plan.hyperparams_file),
             "params": plan.params,
+            "eval_freq": plan.eval_freq,
+            "eval_episodes": plan.eval_episodes,
+            "deploy_alpha": None if plan.deployment is None else plan.deployment["alpha"],
+            "deploy_validation_episodes": None if plan.deployment is None else plan.deployment["validation_episodes"],
         },
         "target_timesteps": plan.timesteps,
         "total_timesteps": int(timesteps_done),
@@ -419,12 +493,12 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
         "status": status,
         "segments": segments,
         "eval": {
-            "freq": plan.config.eval_freq,
-            "episodes": plan.config.eval_episodes,
+            "freq": plan.eval_freq,
+            "episodes": plan.eval_episodes,
             "log": EVAL_LOG,
             "env_kwargs": plan.eval_env_kwargs,
         },
-        "deployment": tracker_settings(plan.config.eval_episodes) if deploys(plan) else None,
+        "deployment": plan.deployment,
         "vec_env": vec_env_kind(plan),
         "torch_threads": plan.config.torch_threads,
         "tensorboard": tensorboard_available(),
@@ -468,11 +542,6 @@ def _build_model(plan: Plan, venv):
     return model, venv
 
 
-def deploys(plan: Plan) -> bool:
-    """Whether the run applies the validated-deployment rule as it trains: a residual env, >= 2 evaluation episodes."""
-    return plan.env_id == RESIDUAL_ENV_ID and plan.config.eval_episodes >= 2
-
-
 def _truncate_eval_log(path: Path, timesteps: int) -> None:
     """Drop the evaluations after ``timesteps`` (made after the checkpoint a resumed run restarts from)."""
     if path.is_file():
@@ -514,7 +583,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
     make_eval_env = functools.partial(make_env, plan.env_id, **plan.eval_env_kwargs)
     record("running")
     tracker = None
-    if deploys(plan):
+    if plan.deployment is not None:
 
         def checkpoint_now() -> tuple[Path, Path]:
             path, stats, _ = checkpoint_files(run_dir / CHECKPOINTS, model.num_timesteps)
@@ -524,14 +593,18 @@ def train_run(plan: Plan) -> dict[str, Any]:
 
         from eval.learning_curves import read_eval_log
 
-        tracker = DeploymentTracker(run_dir, make_eval_env, plan.config.eval_episodes, checkpoint_now)
+        settings = plan.deployment
+        tracker = DeploymentTracker(
+            run_dir, make_eval_env, plan.eval_episodes, checkpoint_now, settings["validation_episodes"],
+            settings["alpha"],
+        )  # fmt: skip
         tracker.start(read_eval_log(run_dir) if (run_dir / EVAL_LOG).is_file() else [])
     evaluation = CostEvalCallback(
         make_eval_env,
         plan.env_id,
         plan.eval_env_kwargs,
-        plan.config.eval_freq,
-        plan.config.eval_episodes,
+        plan.eval_freq,
+        plan.eval_episodes,
         run_dir / EVAL_LOG,
         wall_offset=sum(s["wall_time_s"] for s in segments),
         on_evaluation=None if tracker is None else tracker.observe,

@@ -83,6 +83,8 @@ from train.arguments import count
 
 #: The share of a run's evaluation episodes that validate by default (module docstring).
 DEFAULT_VALIDATION_SHARE = 0.7
+#: The default alpha: the return interval is the 95 % one.
+DEFAULT_ALPHA = 0.05
 #: The files of the rule applied during training, in the run directory (module docstring).
 DEPLOYMENT_LOG = "deployment.jsonl"
 DEPLOYED = "deployed"
@@ -94,7 +96,7 @@ RULE = (
 )
 
 
-def _return_difference(base: list[dict], episodes: list[dict], alpha: float = 0.05) -> dict:
+def _return_difference(base: list[dict], episodes: list[dict], alpha: float = DEFAULT_ALPHA) -> dict:
     """The paired bootstrap interval of the per-episode return difference (``episodes`` minus ``base``)."""
     from train.residual_vs_base import paired_interval
 
@@ -108,7 +110,7 @@ def _whys(base: list[dict], episodes: list[dict]) -> list[list[str]]:
     return [_worse(envelope([b]), e) for b, e in zip(base, episodes, strict=True)]
 
 
-def judge(base: list[dict], candidate: list[dict], alpha: float = 0.05) -> dict:
+def judge(base: list[dict], candidate: list[dict], alpha: float = DEFAULT_ALPHA) -> dict:
     """The rule's three checks of ``candidate`` against ``base`` on the same episodes, and the verdict.
 
     ``alpha``: the return interval is the 1 - alpha two-sided one, so its lower end is a one-sided
@@ -143,7 +145,9 @@ def against_base(base: list[dict], episodes: list[dict]) -> dict:
     }
 
 
-def rule_step(base: list[dict], row: dict, deployed: dict | None, validation_episodes: int, alpha: float = 0.05):
+def rule_step(
+    base: list[dict], row: dict, deployed: dict | None, validation_episodes: int, alpha: float = DEFAULT_ALPHA
+):
     """One evaluation under the rule: the candidate of ``row`` judged on the first ``validation_episodes``.
 
     ``deployed`` is the eval row of the policy deployed before it (None: the base alone). Returns
@@ -158,7 +162,7 @@ def rule_step(base: list[dict], row: dict, deployed: dict | None, validation_epi
     return verdict, deployed, deployed_test
 
 
-def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alpha: float = 0.05) -> dict:
+def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alpha: float = DEFAULT_ALPHA) -> dict:
     """The rule along one run: ``rows`` its ``eval.jsonl`` rows, ``base`` the base's episodes (same seeds).
 
     Returns the base on the test episodes (``base_test``: an eval.jsonl-like summary) and one
@@ -219,7 +223,7 @@ def default_validation_episodes(n_episodes: int) -> int:
     return min(max(round(DEFAULT_VALIDATION_SHARE * n_episodes), 1), n_episodes - 1)
 
 
-def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, alpha: float = 0.05) -> dict:
+def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, alpha: float = DEFAULT_ALPHA) -> dict:
     """``deployment`` for every run (its ``eval.jsonl`` and ``card.json``), the base run once per evaluation env."""
     from eval.learning_curves import read_eval_log
     from train.callbacks import run_episodes
@@ -318,7 +322,7 @@ def _write_policy(target: Path, model: Path, stats: Path, card: dict, record: di
     (target / "card.json").write_text(json.dumps(card, indent=1) + "\n")
 
 
-def tracker_settings(n_episodes: int, validation_episodes: int | None = None, alpha: float = 0.05) -> dict:
+def tracker_settings(n_episodes: int, validation_episodes: int | None = None, alpha: float = DEFAULT_ALPHA) -> dict:
     """The settings of a ``DeploymentTracker`` (for a run's card): the rule, alpha, the split, its files."""
     v = default_validation_episodes(n_episodes) if validation_episodes is None else validation_episodes
     return {
@@ -346,7 +350,7 @@ class DeploymentTracker:
 
     def __init__(
         self, run_dir: Path, make_env, n_episodes: int, save_checkpoint, validation_episodes: int | None = None,
-        alpha: float = 0.05,
+        alpha: float = DEFAULT_ALPHA,
     ) -> None:  # fmt: skip
         if n_episodes < 2:
             raise ValueError(f"n_episodes must be >= 2 evaluation episodes (validation and test), got {n_episodes}")
@@ -497,7 +501,7 @@ def main(argv: list[str]) -> int:
         help="the first V evaluation episodes validate, the rest test (default: 70 %%)",
     )  # fmt: skip
     parser.add_argument(
-        "--alpha", type=float, default=0.05,
+        "--alpha", type=float, default=DEFAULT_ALPHA,
         help="the return interval's 1 - alpha (default 0.05: 95 %%); e.g. 0.05 / evaluations for Bonferroni's",
     )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="write the whole analysis to this JSON file")

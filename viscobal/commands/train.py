@@ -86,11 +86,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--eval-freq",
         type=count(0),
-        default=100_000,
-        help="evaluate every so many total env steps, and at the start and end (0: start and end only; default 100000)",
+        help="evaluate every so many total env steps, and at the start and end (0: start and end only; default "
+        "100000, with --resume the card's)",
     )
     parser.add_argument(
-        "--eval-episodes", type=count(1), default=5, help="episodes per evaluation, fixed seeds (default 5)"
+        "--eval-episodes",
+        type=count(1),
+        help="episodes per evaluation, fixed seeds (default 5, with --resume the card's)",
+    )
+    parser.add_argument(
+        "--deploy-alpha",
+        type=float,
+        metavar="ALPHA",
+        help="residual-ppo: the validated deployment's level, in (0, 1): an evaluation is accepted only if its "
+        "paired 1 - ALPHA bootstrap return interval on the validation episodes lies above 0 (default 0.05, with "
+        "--resume the card's; e.g. 0.05 / the number of evaluations for Bonferroni's correction)",
+    )
+    parser.add_argument(
+        "--deploy-validation-episodes",
+        type=count(1),
+        metavar="N",
+        help="residual-ppo: the first N evaluation episodes validate, the rest test the deployed policy "
+        "(default 70 %% of --eval-episodes, with --resume the card's)",
     )
     parser.add_argument(
         "--checkpoint-freq",
@@ -140,7 +157,10 @@ def train_argv(plan, *, resume: bool = False) -> list[str]:
         argv += ["--hyperparams", str(plan.hyperparams_file)]
     if plan.params:
         argv += ["--params", json.dumps(plan.params)]
-    argv += ["--eval-freq", str(c.eval_freq), "--eval-episodes", str(c.eval_episodes)]
+    argv += ["--eval-freq", str(plan.eval_freq), "--eval-episodes", str(plan.eval_episodes)]
+    if plan.deployment is not None:
+        argv += ["--deploy-alpha", repr(plan.deployment["alpha"])]
+        argv += ["--deploy-validation-episodes", str(plan.deployment["validation_episodes"])]
     argv += ["--checkpoint-freq", str(c.checkpoint_freq), "--vec-env", c.vec_env]
     argv += ["--torch-threads", str(c.torch_threads), "--out", str(c.out)]
     return argv + (["--resume"] if resume else [])
@@ -173,7 +193,8 @@ def _plans(args: argparse.Namespace) -> list:
         config = RunConfig(
             algo=args.algo, seed=seed, out=out, timesteps=args.timesteps, env_kwargs=env_kwargs,
             eval_env_kwargs=eval_env_kwargs, n_envs=args.n_envs, hyperparams=args.hyperparams, params=params,
-            eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
+            eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, deploy_alpha=args.deploy_alpha,
+            deploy_validation_episodes=args.deploy_validation_episodes, checkpoint_freq=args.checkpoint_freq,
             vec_env=args.vec_env,
             torch_threads=args.torch_threads, progress_bar=progress_bar, resume=args.resume,
         )  # fmt: skip
