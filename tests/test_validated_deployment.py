@@ -146,7 +146,8 @@ def test_the_rule_applied_during_training_gives_the_analysis_made_afterwards(tmp
     assert card["deployment"]["alpha"] == card["settings"]["deploy_alpha"] == 0.2
     assert "--deploy-alpha 0.2 --deploy-validation-episodes 3" in card["command"]
     lines = _deployment_log(run_dir)
-    out = vd.analyse([run_dir], validation_episodes=3, alpha=0.2)[str(run_dir)]
+    out = vd.analyse([run_dir])[str(run_dir)]  # the rule as the run applied it, from its card
+    assert (out["alpha"], out["validation_episodes"]) == (0.2, 3)
     assert [line["timesteps"] for line in lines] == [e["timesteps"] for e in out["evaluations"]] == [0, 1024, 2048]
     for line, e in zip(lines, out["evaluations"], strict=True):
         assert line["validation"] == e["validation"] and e["validation"]["return_difference"]["n"] == 3

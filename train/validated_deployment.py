@@ -223,8 +223,12 @@ def default_validation_episodes(n_episodes: int) -> int:
     return min(max(round(DEFAULT_VALIDATION_SHARE * n_episodes), 1), n_episodes - 1)
 
 
-def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, alpha: float = DEFAULT_ALPHA) -> dict:
-    """``deployment`` for every run (its ``eval.jsonl`` and ``card.json``), the base run once per evaluation env."""
+def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, alpha: float | None = None) -> dict:
+    """``deployment`` for every run (its ``eval.jsonl`` and ``card.json``), the base run once per evaluation env.
+
+    ``validation_episodes`` and ``alpha`` default to the run's: those its card records (the rule
+    as ``viscobal train`` applied it), else ``default_validation_episodes`` and ``DEFAULT_ALPHA``.
+    """
     from eval.learning_curves import read_eval_log
     from train.callbacks import run_episodes
     from train.residual_vs_base import ZeroResidual, curve_env_kwargs
@@ -239,8 +243,9 @@ def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, 
         key = (card["env_id"], json.dumps(env_kwargs, sort_keys=True), seeds)
         if key not in bases:
             bases[key] = run_episodes(ZeroResidual(), make_env(card["env_id"], **env_kwargs), seeds)
-        v = default_validation_episodes(len(seeds)) if validation_episodes is None else validation_episodes
-        out[str(run_dir)] = deployment(rows, bases[key], v, alpha)
+        applied = card.get("deployment") or tracker_settings(len(seeds))
+        v = applied["validation_episodes"] if validation_episodes is None else validation_episodes
+        out[str(run_dir)] = deployment(rows, bases[key], v, applied["alpha"] if alpha is None else alpha)
     return out
 
 
@@ -498,18 +503,19 @@ def main(argv: list[str]) -> int:
     parser.add_argument("run_dirs", nargs="+", help="residual training runs (viscobal train's seed-S)")
     parser.add_argument(
         "--validation-episodes", type=count(1), default=None,
-        help="the first V evaluation episodes validate, the rest test (default: 70 %%)",
+        help="the first V evaluation episodes validate, the rest test (default: the run's, from its card; 70 %%)",
     )  # fmt: skip
     parser.add_argument(
-        "--alpha", type=float, default=DEFAULT_ALPHA,
-        help="the return interval's 1 - alpha (default 0.05: 95 %%); e.g. 0.05 / evaluations for Bonferroni's",
+        "--alpha", type=float, default=None,
+        help="the return interval's 1 - alpha (default: the run's, from its card; 0.05: 95 %%); e.g. 0.05 / "
+        "evaluations for Bonferroni's",
     )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="write the whole analysis to this JSON file")
     parser.add_argument("--curves-dir", type=Path, default=None, help="write the two curves' eval.jsonl files here")
     parser.add_argument("--figure", type=Path, default=None, help="draw the two curves into this PNG")
     parser.add_argument("--export", type=Path, default=None, help="copy each run's finally deployed checkpoint here")
     args = parser.parse_args(argv)
-    if not 0.0 < args.alpha < 1.0:
+    if args.alpha is not None and not 0.0 < args.alpha < 1.0:
         parser.error(f"argument --alpha: must be in (0, 1), got {args.alpha}")
     out = analyse(args.run_dirs, args.validation_episodes, args.alpha)
     _print(out)
