@@ -26,18 +26,14 @@ from __future__ import annotations
 
 import json
 import pickle
-import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agents.run_files import CARD_FILE, MODEL_FILE, VECNORMALIZE_FILE, statistics_file
 from viscobal_env.errors import ConfigError
 
-CARD_FILE = "card.json"
-MODEL_FILE = "model.zip"
-VECNORMALIZE_FILE = "vecnormalize.pkl"
-_CHECKPOINT = re.compile(r"model_(\d+)_steps\.zip")
 #: SB3 algorithm classes a card may name.
 ALGORITHM_CLASSES = ("PPO", "SAC")
 
@@ -127,8 +123,7 @@ def _model_files(path: Path) -> tuple[Path, Path, Path | None]:
         raise ConfigError(
             f"no trained agent at {str(path)!r}: give a run directory of `viscobal train` or a model .zip"
         )
-    checkpoint = _CHECKPOINT.fullmatch(path.name)
-    stats = path.parent / (f"model_vecnormalize_{checkpoint.group(1)}_steps.pkl" if checkpoint else VECNORMALIZE_FILE)
+    stats = statistics_file(path)
     cards = [d / CARD_FILE for d in (path.parent, path.parent.parent) if (d / CARD_FILE).is_file()]
     return path, stats, cards[0] if cards else None
 

@@ -50,6 +50,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 
 from agents.loader import LearnedPolicy, ObservationNormalizer
+from agents.run_files import CHECKPOINT_PREFIX, checkpoint_steps
 from viscobal_env.errors import ConfigError
 
 #: Reset seed of evaluation episode j: EVAL_SEED_BASE + j (disjoint from the training envs' seeds).
@@ -368,14 +369,18 @@ class RunCheckpointCallback(CheckpointCallback):
 
     Args:
         save_freq: total environment steps between checkpoints (0: only when ``save`` is called).
-        save_path: the checkpoint directory; files ``model_<N>_steps.zip``,
-            ``model_vecnormalize_<N>_steps.pkl``, ``model_replay_buffer_<N>_steps.pkl`` (off-policy).
+        save_path: the checkpoint directory; the files of ``agents.run_files.checkpoint_files``
+            (the replay buffer for off-policy algorithms only).
         on_save: called after each checkpoint (``viscobal train`` rewrites the card there).
     """
 
     def __init__(self, save_freq: int, save_path: Path, on_save=None) -> None:
         super().__init__(
-            save_freq=1, save_path=str(save_path), name_prefix="model", save_replay_buffer=True, save_vecnormalize=True
+            save_freq=1,
+            save_path=str(save_path),
+            name_prefix=CHECKPOINT_PREFIX,
+            save_replay_buffer=True,
+            save_vecnormalize=True,
         )
         self.every = save_freq
         self.on_save = on_save
@@ -397,7 +402,8 @@ class RunCheckpointCallback(CheckpointCallback):
         self.num_timesteps = self.model.num_timesteps
         super()._on_step()  # save_freq = 1: always saves
         self._schedule.due = False
-        buffers = sorted(Path(self.save_path).glob("model_replay_buffer_*_steps.pkl"), key=checkpoint_steps)
+        pattern = f"{CHECKPOINT_PREFIX}_replay_buffer_*_steps.pkl"
+        buffers = sorted(Path(self.save_path).glob(pattern), key=checkpoint_steps)
         for old in buffers[:-1]:
             old.unlink()
         if self.on_save is not None:
@@ -425,18 +431,3 @@ class DueEvery:
         if self._next is not None and timesteps >= self._next:
             self._next = self._next_multiple(timesteps)
             self.due = True
-
-
-def checkpoint_steps(path: Path) -> int:
-    """N of a checkpoint file ``model_[<kind>_]<N>_steps.<ext>``."""
-    return int(path.name.rsplit("_steps", 1)[0].rsplit("_", 1)[1])
-
-
-def checkpoint_files(directory: Path, steps: int) -> tuple[Path, Path, Path]:
-    """The (model, VecNormalize statistics, replay buffer) files ``RunCheckpointCallback`` writes at ``steps``."""
-    directory = Path(directory)
-    return (
-        directory / f"model_{steps}_steps.zip",
-        directory / f"model_vecnormalize_{steps}_steps.pkl",
-        directory / f"model_replay_buffer_{steps}_steps.pkl",
-    )

@@ -54,13 +54,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agents.run_files import (
+    CARD_FILE,
+    CHECKPOINT_PREFIX,
+    CHECKPOINTS_DIR,
+    MODEL_FILE,
+    VECNORMALIZE_FILE,
+    checkpoint_files,
+    checkpoint_steps,
+)
 from train.hyperparameters import ALGORITHMS, Algorithm, Hyperparams, describe, load_hyperparams
 from train.validated_deployment import DEFAULT_ALPHA, DeploymentTracker, tracker_settings
 from viscobal_env import RESIDUAL_ENV_ID
 from viscobal_env.errors import ConfigError
 
-CARD = "card.json"
-CHECKPOINTS = "checkpoints"
 EVAL_LOG = "eval.jsonl"
 VEC_ENVS = ("auto", "batched", "dummy", "subproc")
 #: Env ids the batched env serves (``SB3VecEnv``): the base env under both spellings.
@@ -187,21 +194,19 @@ class Plan:
 
 
 def _newest_checkpoint(run_dir: Path) -> Path | None:
-    from train.callbacks import checkpoint_steps
-
-    models = sorted((run_dir / CHECKPOINTS).glob("model_*_steps.zip"), key=checkpoint_steps)
+    models = sorted((run_dir / CHECKPOINTS_DIR).glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"), key=checkpoint_steps)
     return models[-1] if models else None
 
 
 def _resumed_settings(config: RunConfig) -> tuple[dict[str, Any], Path, int]:
     """(card, newest checkpoint, next segment) of the run to resume, or ConfigError."""
-    card_path = config.run_dir / CARD
+    card_path = config.run_dir / CARD_FILE
     if not card_path.is_file():
-        raise ConfigError(f"--resume: {str(config.run_dir)!r} holds no run (no {CARD}); drop --resume to start it")
+        raise ConfigError(f"--resume: {str(config.run_dir)!r} holds no run (no {CARD_FILE}); drop --resume to start it")
     card = json.loads(card_path.read_text())
     checkpoint = _newest_checkpoint(config.run_dir)
     if checkpoint is None:
-        raise ConfigError(f"--resume: {str(config.run_dir / CHECKPOINTS)!r} holds no checkpoint to continue from")
+        raise ConfigError(f"--resume: {str(config.run_dir / CHECKPOINTS_DIR)!r} holds no checkpoint to continue from")
     segment = len(card.get("segments", []))
     if segment > MAX_SEGMENTS:
         raise ConfigError(f"--resume: the run already has {segment} segments (at most {MAX_SEGMENTS})")
@@ -246,7 +251,7 @@ def plan(config: RunConfig) -> Plan:
                     f"--resume: {key} = {given[key]!r} differs from the run's card ({recorded!r}); "
                     "leave it out to keep the run's value"
                 )
-    elif (config.run_dir / CARD).exists():
+    elif (config.run_dir / CARD_FILE).exists():
         raise ConfigError(
             f"{str(config.run_dir)!r} already holds a run: pass --resume to continue it, or choose another --out"
         )
@@ -506,7 +511,7 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
         "command": shlex.join(plan.command),
         "argv": plan.command,
     }
-    _write_json(plan.config.run_dir / CARD, card)
+    _write_json(plan.config.run_dir / CARD_FILE, card)
     return card
 
 
@@ -515,8 +520,6 @@ def _build_model(plan: Plan, venv):
     import numpy as np
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecNormalize
-
-    from train.callbacks import checkpoint_files, checkpoint_steps
 
     algorithm = plan.algorithm.sb3()
     hp = plan.hyperparams
@@ -555,7 +558,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
     Raises:
         KeyboardInterrupt: after saving a checkpoint and the card (status "interrupted").
     """
-    from train.callbacks import CostEvalCallback, RunCheckpointCallback, checkpoint_files, checkpoint_steps
+    from train.callbacks import CostEvalCallback, RunCheckpointCallback
 
     configure_torch(plan.config.torch_threads)
     run_dir = plan.config.run_dir
@@ -578,7 +581,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
         return write_card(plan, status=status, timesteps_done=model.num_timesteps, segments=[*segments, done])
 
     checkpoints = RunCheckpointCallback(
-        plan.config.checkpoint_freq, run_dir / CHECKPOINTS, on_save=functools.partial(record, "running")
+        plan.config.checkpoint_freq, run_dir / CHECKPOINTS_DIR, on_save=functools.partial(record, "running")
     )
     make_eval_env = functools.partial(make_env, plan.env_id, **plan.eval_env_kwargs)
     record("running")
@@ -586,7 +589,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
     if plan.deployment is not None:
 
         def checkpoint_now() -> tuple[Path, Path]:
-            path, stats, _ = checkpoint_files(run_dir / CHECKPOINTS, model.num_timesteps)
+            path, stats, _ = checkpoint_files(run_dir / CHECKPOINTS_DIR, model.num_timesteps)
             if not path.is_file():
                 checkpoints.save()
             return path, stats
@@ -624,8 +627,8 @@ def train_run(plan: Plan) -> dict[str, Any]:
     finally:
         venv.close()
     checkpoints.save()
-    model.save(run_dir / "model.zip")
+    model.save(run_dir / MODEL_FILE)
     vec_normalize = model.get_vec_normalize_env()
     if vec_normalize is not None:
-        vec_normalize.save(str(run_dir / "vecnormalize.pkl"))
+        vec_normalize.save(str(run_dir / VECNORMALIZE_FILE))
     return record("complete")

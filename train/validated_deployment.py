@@ -79,6 +79,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from agents.run_files import CARD_FILE, CHECKPOINTS_DIR, MODEL_FILE, VECNORMALIZE_FILE, checkpoint_files
 from train.arguments import count
 
 #: The share of a run's evaluation episodes that validate by default (module docstring).
@@ -237,7 +238,7 @@ def analyse(run_dirs: list[str | Path], validation_episodes: int | None = None, 
     out, bases = {}, {}
     for run_dir in run_dirs:
         rows = read_eval_log(run_dir)
-        card = json.loads((Path(run_dir) / "card.json").read_text())
+        card = json.loads((Path(run_dir) / CARD_FILE).read_text())
         env_kwargs = curve_env_kwargs(card)
         seeds = tuple(e["seed"] for e in rows[0]["episodes"])
         key = (card["env_id"], json.dumps(env_kwargs, sort_keys=True), seeds)
@@ -268,18 +269,16 @@ def write_curves(out: dict, curves_dir: str | Path) -> dict[str, list[Path]]:
 
 def export(out: dict, export_dir: str | Path) -> list[Path]:
     """Copy each run's finally deployed checkpoint, its statistics and the annotated card (module docstring)."""
-    from train.callbacks import checkpoint_files
-
     written = []
     for run_dir, result in out.items():
         steps = result["finally_deployed_timesteps"]
         if steps is None:
             print(f"{run_dir}: no checkpoint was accepted; the deployed policy is the base alone (nothing exported)")
             continue
-        card = json.loads((Path(run_dir) / "card.json").read_text())
-        model, stats, _ = checkpoint_files(Path(run_dir) / "checkpoints", steps)
+        card = json.loads((Path(run_dir) / CARD_FILE).read_text())
+        model, stats, _ = checkpoint_files(Path(run_dir) / CHECKPOINTS_DIR, steps)
         if not model.is_file() and steps == card.get("total_timesteps"):  # the last evaluation: the final model
-            model, stats = Path(run_dir) / "model.zip", Path(run_dir) / "vecnormalize.pkl"
+            model, stats = Path(run_dir) / MODEL_FILE, Path(run_dir) / VECNORMALIZE_FILE
         if not model.is_file():
             raise FileNotFoundError(
                 f"{str(model)!r} does not exist: --export needs a checkpoint at every evaluation "
@@ -315,16 +314,16 @@ def _write_policy(target: Path, model: Path, stats: Path, card: dict, record: di
     from train.residual_vs_base import curve_env_kwargs
 
     target.mkdir(parents=True, exist_ok=True)
-    (target / "card.json").unlink(missing_ok=True)
-    shutil.copyfile(model, target / "model.zip")
-    (target / "vecnormalize.pkl").unlink(missing_ok=True)
+    (target / CARD_FILE).unlink(missing_ok=True)
+    shutil.copyfile(model, target / MODEL_FILE)
+    (target / VECNORMALIZE_FILE).unlink(missing_ok=True)
     if stats.is_file():
-        shutil.copyfile(stats, target / "vecnormalize.pkl")
+        shutil.copyfile(stats, target / VECNORMALIZE_FILE)
     card = dict(card)
     training_env_kwargs = card["env_kwargs"]
     card["env_kwargs"] = curve_env_kwargs(card)  # where it was validated
     card["validated_deployment"] = {**record, "training_env_kwargs": training_env_kwargs}
-    (target / "card.json").write_text(json.dumps(card, indent=1) + "\n")
+    (target / CARD_FILE).write_text(json.dumps(card, indent=1) + "\n")
 
 
 def tracker_settings(n_episodes: int, validation_episodes: int | None = None, alpha: float = DEFAULT_ALPHA) -> dict:
@@ -395,13 +394,11 @@ class DeploymentTracker:
         if steps is None:
             shutil.rmtree(self.deployed_dir, ignore_errors=True)
             return
-        card_path = self.deployed_dir / "card.json"
+        card_path = self.deployed_dir / CARD_FILE
         if card_path.is_file():
             if json.loads(card_path.read_text())["validated_deployment"]["checkpoint_timesteps"] == steps:
                 return
-        from train.callbacks import checkpoint_files
-
-        model, stats, _ = checkpoint_files(self.run_dir / "checkpoints", steps)
+        model, stats, _ = checkpoint_files(self.run_dir / CHECKPOINTS_DIR, steps)
         if not model.is_file():
             raise FileNotFoundError(
                 f"{str(model)!r} does not exist: it is the policy {DEPLOYMENT_LOG} deploys; restore it, or start "
@@ -410,7 +407,7 @@ class DeploymentTracker:
         self._deploy(model, stats, steps)
 
     def _deploy(self, model: Path, stats: Path, steps: int) -> None:
-        card = json.loads((self.run_dir / "card.json").read_text())
+        card = json.loads((self.run_dir / CARD_FILE).read_text())
         record = _record(self.run_dir, steps, self.alpha, self.validation_episodes, self.settings["test_episodes"])
         _write_policy(self.deployed_dir, model, stats, card, {**record, "command": card.get("command")})
 
