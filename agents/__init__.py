@@ -2,5 +2,6 @@
 
 The paper's controllers as policies (``controller_policy``), the residual env on a controller
 (``residual``), trained agents loaded from ``viscobal train`` runs (``loader``; the shipped ones
-in ``agents/trained/``), and the SB3 adapter of the batched vector env (``sb3_vec_env``).
+in ``agents/trained/``; a run directory's file names in ``run_files``), and the SB3 adapter of
+the batched vector env (``sb3_vec_env``).
 """
