@@ -115,10 +115,17 @@ def test_resume_continues_the_timestep_count(ppo_run, tmp_path, capsys):
     assert _train(out, "--resume", "--eval-episodes", "3", "--no-progress-bar", timesteps=3072) == 2
     assert "eval_episodes = 3 differs from the run's card (2)" in capsys.readouterr().err
 
-    assert _train(out, "--resume", "--no-progress-bar", timesteps=3072) == 0  # the card's evaluation settings
+    assert _train(out, "--resume", "--no-progress-bar", timesteps=3072) == 0  # the card's settings
     card = json.loads((run_dir / "card.json").read_text())
     assert card["settings"]["eval_freq"] == card["eval"]["freq"] == 1024 and card["eval"]["episodes"] == 2
     assert all(len(row["episodes"]) == 2 for row in _eval_rows(run_dir))
+    assert (card["settings"]["checkpoint_freq"], card["vec_env"], card["torch_threads"]) == (500_000, "batched", 1)
+    assert "--checkpoint-freq 500000 --vec-env batched --torch-threads 1" in card["command"]
+    from train.run import RunConfig, plan
+
+    changed = plan(RunConfig("ppo", 0, out, timesteps=4096, checkpoint_freq=1024, vec_env="dummy", torch_threads=2,
+                             resume=True))  # fmt: skip
+    assert (changed.checkpoint_freq, changed.vec_env, changed.torch_threads) == (1024, "dummy", 2)  # how, not what
     assert card["total_timesteps"] == 3072 and card["env_kwargs"] == {"max_episode_steps": EPISODE_STEPS}
     assert [(s["start_timesteps"], s["end_timesteps"]) for s in card["segments"]] == [(0, 2048), (2048, 3072)]
     assert card["segments"][1]["from_checkpoint"] == "model_2048_steps.zip"

@@ -76,15 +76,19 @@ BATCHED_ENV_IDS = ("VisoElasticBalance-v0", "ViscoElasticBalance-v0")
 MAX_SEED = 2**30 - 1
 #: Most training envs and resumed segments a run may have (each indexes 16 bits of the env seed).
 MAX_ENVS = MAX_SEGMENTS = 2**16 - 1
-#: Evaluation defaults of a fresh run (a resumed run keeps its card's).
+#: Defaults of a fresh run (a resumed run takes its card's).
 DEFAULT_EVAL_FREQ = 100_000
 DEFAULT_EVAL_EPISODES = 5
+DEFAULT_CHECKPOINT_FREQ = 500_000
 #: The settings a resumed run must share with its card (those left out are taken from it): what
 #: decides the trained weights, the learning curve and the validated deployment's verdicts.
 RESUME_SETTINGS = (
     "env_kwargs", "eval_env_kwargs", "n_envs", "hyperparams_file", "params", "eval_freq", "eval_episodes",
     "deploy_alpha", "deploy_validation_episodes",
 )  # fmt: skip
+#: The settings a resumed run takes from its card when left out, and may change: how it runs
+#: (checkpoints, vectorisation, threads), not what it computes.
+RESUME_DEFAULTS = ("checkpoint_freq", "vec_env", "torch_threads")
 
 
 def configure_torch(threads: int) -> None:
@@ -129,9 +133,10 @@ class RunConfig:
         deploy_alpha, deploy_validation_episodes: the validated deployment's alpha and
             validation split (a residual run with >= 2 evaluation episodes only); None: the
             defaults of ``train.validated_deployment`` (0.05, 70 % of the episodes).
-        checkpoint_freq: checkpoint every so many total steps (0: only at the end).
-        vec_env: "auto", "batched", "dummy" or "subproc" (module docstring).
-        torch_threads: ``torch.set_num_threads`` of the run.
+        checkpoint_freq: checkpoint every so many total steps (0: only at the end); None:
+            ``DEFAULT_CHECKPOINT_FREQ``.
+        vec_env: "auto", "batched", "dummy" or "subproc" (module docstring); None: "auto".
+        torch_threads: ``torch.set_num_threads`` of the run; None: 1.
         progress_bar: SB3's progress bar (tqdm + rich).
         resume: continue from the newest checkpoint of the run directory.
     """
@@ -149,9 +154,9 @@ class RunConfig:
     eval_episodes: int | None = None
     deploy_alpha: float | None = None
     deploy_validation_episodes: int | None = None
-    checkpoint_freq: int = 500_000
-    vec_env: str = "auto"
-    torch_threads: int = 1
+    checkpoint_freq: int | None = None
+    vec_env: str | None = None
+    torch_threads: int | None = None
     progress_bar: bool = False
     resume: bool = False
 
@@ -176,6 +181,9 @@ class Plan:
     timesteps: int
     eval_freq: int
     eval_episodes: int
+    checkpoint_freq: int
+    vec_env: str
+    torch_threads: int
     deployment: dict[str, Any] | None = None  # the validated deployment's settings (tracker_settings), if it applies
     card: dict[str, Any] | None = None  # the card of the run being resumed
     checkpoint: Path | None = None  # its newest checkpoint
@@ -217,15 +225,14 @@ def plan(config: RunConfig) -> Plan:
     """Resolve and check ``config`` before anything runs; ConfigError names what is wrong.
 
     Checks: the algorithm, the seed range, the hyperparameter file and entry (with ``params``),
-    n_envs, and for a fresh run that the run directory holds no run yet, for ``resume`` that it
-    holds one whose card agrees with every setting given (settings not given come from the card).
+    n_envs, the evaluation, checkpoint and deployment settings, and for a fresh run that the run
+    directory holds no run yet, for ``resume`` that it holds one whose card agrees with every
+    ``RESUME_SETTINGS`` entry given (settings not given come from the card, ``_apply_card``).
     """
     if config.algo not in ALGORITHMS:
         raise ConfigError(f"unknown algorithm {config.algo!r}; valid: {sorted(ALGORITHMS)}")
     if not 0 <= config.seed <= MAX_SEED:
         raise ConfigError(f"seed must be in [0, {MAX_SEED}], got {config.seed}")
-    if config.vec_env not in VEC_ENVS:
-        raise ConfigError(f"vec_env must be one of {list(VEC_ENVS)}, got {config.vec_env!r}")
     algorithm = ALGORITHMS[config.algo]
     given = {
         "env_kwargs": config.env_kwargs,
@@ -238,23 +245,8 @@ def plan(config: RunConfig) -> Plan:
         "deploy_alpha": config.deploy_alpha,
         "deploy_validation_episodes": config.deploy_validation_episodes,
     }
-    card = checkpoint = None
-    segment = 0
-    if config.resume:
-        card, checkpoint, segment = _resumed_settings(config)
-        for key in RESUME_SETTINGS:
-            recorded = _recorded_setting(card, key)
-            if given[key] is None:
-                given[key] = recorded
-            elif given[key] != recorded:
-                raise ConfigError(
-                    f"--resume: {key} = {given[key]!r} differs from the run's card ({recorded!r}); "
-                    "leave it out to keep the run's value"
-                )
-    elif (config.run_dir / CARD_FILE).exists():
-        raise ConfigError(
-            f"{str(config.run_dir)!r} already holds a run: pass --resume to continue it, or choose another --out"
-        )
+    runs = {"checkpoint_freq": config.checkpoint_freq, "vec_env": config.vec_env, "torch_threads": config.torch_threads}
+    card, checkpoint, segment = _apply_card(config, given, runs)
     hyperparams_file = None if given["hyperparams_file"] is None else Path(given["hyperparams_file"])
     params = dict(given["params"] or {})
     hp = load_hyperparams(algorithm, hyperparams_file, params)
@@ -272,15 +264,10 @@ def plan(config: RunConfig) -> Plan:
         timesteps = hp.n_timesteps if card is None else card["target_timesteps"]
     if timesteps < 1:
         raise ConfigError(f"timesteps must be >= 1, got {timesteps}")
-    eval_freq = DEFAULT_EVAL_FREQ if given["eval_freq"] is None else given["eval_freq"]
-    eval_episodes = DEFAULT_EVAL_EPISODES if given["eval_episodes"] is None else given["eval_episodes"]
-    if eval_freq < 0:
-        raise ConfigError(f"eval_freq must be >= 0 total env steps, got {eval_freq}")
-    if eval_episodes < 1:
-        raise ConfigError(f"eval_episodes must be >= 1, got {eval_episodes}")
-    deployment = _deployment_settings(
-        algorithm.env_id, eval_episodes, given["deploy_alpha"], given["deploy_validation_episodes"]
-    )
+    eval_episodes = _at_least("eval_episodes", given["eval_episodes"], DEFAULT_EVAL_EPISODES, 1)
+    vec_env = "auto" if runs["vec_env"] is None else runs["vec_env"]
+    if vec_env not in VEC_ENVS:
+        raise ConfigError(f"vec_env must be one of {list(VEC_ENVS)}, got {vec_env!r}")
     return Plan(
         config=config,
         algorithm=algorithm,
@@ -291,13 +278,57 @@ def plan(config: RunConfig) -> Plan:
         params=params,
         n_envs=n_envs,
         timesteps=timesteps,
-        eval_freq=eval_freq,
+        eval_freq=_at_least("eval_freq", given["eval_freq"], DEFAULT_EVAL_FREQ, 0, " total env steps"),
         eval_episodes=eval_episodes,
-        deployment=deployment,
+        checkpoint_freq=_at_least(
+            "checkpoint_freq", runs["checkpoint_freq"], DEFAULT_CHECKPOINT_FREQ, 0, " total env steps"
+        ),
+        vec_env=vec_env,
+        torch_threads=_at_least("torch_threads", runs["torch_threads"], 1, 1),
+        deployment=_deployment_settings(
+            algorithm.env_id, eval_episodes, given["deploy_alpha"], given["deploy_validation_episodes"]
+        ),
         card=card,
         checkpoint=checkpoint,
         segment=segment,
     )
+
+
+def _apply_card(config: RunConfig, given: dict[str, Any], runs: dict[str, Any]) -> tuple:
+    """(card, newest checkpoint, segment) of a resumed run, ``given`` and ``runs`` completed from its card.
+
+    A fresh run gets (None, None, 0) and must not find a run in its directory. A resumed run's
+    ``RESUME_SETTINGS`` left out (None in ``given``) are its card's and those given must equal
+    them; its ``RESUME_DEFAULTS`` left out (None in ``runs``) are its card's.
+    """
+    if not config.resume:
+        if (config.run_dir / CARD_FILE).exists():
+            raise ConfigError(
+                f"{str(config.run_dir)!r} already holds a run: pass --resume to continue it, or choose another --out"
+            )
+        return None, None, 0
+    card, checkpoint, segment = _resumed_settings(config)
+    for key in RESUME_SETTINGS:
+        recorded = _recorded_setting(card, key)
+        if given[key] is None:
+            given[key] = recorded
+        elif given[key] != recorded:
+            raise ConfigError(
+                f"--resume: {key} = {given[key]!r} differs from the run's card ({recorded!r}); "
+                "leave it out to keep the run's value"
+            )
+    for key in RESUME_DEFAULTS:
+        if runs[key] is None:
+            runs[key] = _recorded_setting(card, key)
+    return card, checkpoint, segment
+
+
+def _at_least(name: str, value: int | None, default: int, minimum: int, unit: str = "") -> int:
+    """``value`` (``default`` when None), which must be >= ``minimum``."""
+    resolved = default if value is None else value
+    if resolved < minimum:
+        raise ConfigError(f"{name} must be >= {minimum}{unit}, got {resolved}")
+    return resolved
 
 
 def _recorded_setting(card: dict[str, Any], key: str) -> Any:
@@ -307,6 +338,11 @@ def _recorded_setting(card: dict[str, Any], key: str) -> Any:
         return settings.get(key)
     if key in ("eval_freq", "eval_episodes"):
         return card["eval"]["freq" if key == "eval_freq" else "episodes"]
+    if key in ("vec_env", "torch_threads"):  # the card's top level: the vectorisation used, the threads
+        return card[key]
+    if key == "checkpoint_freq":  # not recorded before: the run's command line has it
+        argv = card["argv"]
+        return int(argv[argv.index("--checkpoint-freq") + 1]) if "--checkpoint-freq" in argv else None
     deployment = card.get("deployment")  # deploy_alpha, deploy_validation_episodes
     if deployment is None:
         return None
@@ -368,8 +404,8 @@ def make_env(env_id: str, **env_kwargs):
 
 
 def vec_env_kind(plan: Plan) -> str:
-    """What ``plan.config.vec_env`` means for this env id and entry: "batched", "dummy" or "subproc"."""
-    kind = plan.config.vec_env
+    """What ``plan.vec_env`` means for this env id and entry: "batched", "dummy" or "subproc"."""
+    kind = plan.vec_env
     batchable = plan.env_id in BATCHED_ENV_IDS and plan.hyperparams.env_wrapper is None
     if kind == "auto":
         return "batched" if batchable else "dummy"
@@ -491,6 +527,7 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
             "eval_episodes": plan.eval_episodes,
             "deploy_alpha": None if plan.deployment is None else plan.deployment["alpha"],
             "deploy_validation_episodes": None if plan.deployment is None else plan.deployment["validation_episodes"],
+            "checkpoint_freq": plan.checkpoint_freq,
         },
         "target_timesteps": plan.timesteps,
         "total_timesteps": int(timesteps_done),
@@ -505,7 +542,7 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
         },
         "deployment": plan.deployment,
         "vec_env": vec_env_kind(plan),
-        "torch_threads": plan.config.torch_threads,
+        "torch_threads": plan.torch_threads,
         "tensorboard": tensorboard_available(),
         "versions": versions(),
         "command": shlex.join(plan.command),
@@ -560,7 +597,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
     """
     from train.callbacks import CostEvalCallback, RunCheckpointCallback
 
-    configure_torch(plan.config.torch_threads)
+    configure_torch(plan.torch_threads)
     run_dir = plan.config.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -581,7 +618,7 @@ def train_run(plan: Plan) -> dict[str, Any]:
         return write_card(plan, status=status, timesteps_done=model.num_timesteps, segments=[*segments, done])
 
     checkpoints = RunCheckpointCallback(
-        plan.config.checkpoint_freq, run_dir / CHECKPOINTS_DIR, on_save=functools.partial(record, "running")
+        plan.checkpoint_freq, run_dir / CHECKPOINTS_DIR, on_save=functools.partial(record, "running")
     )
     make_eval_env = functools.partial(make_env, plan.env_id, **plan.eval_env_kwargs)
     record("running")

@@ -81,7 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--resume",
         action="store_true",
         help="continue each run from its newest checkpoint (model, VecNormalize statistics, replay buffer, "
-        "timestep count) up to --timesteps; settings left out are taken from its card.json",
+        "timestep count) up to --timesteps; settings left out are taken from its card.json (those that decide "
+        "the results must not differ from it; --checkpoint-freq, --vec-env and --torch-threads may)",
     )
     parser.add_argument(
         "--eval-freq",
@@ -112,23 +113,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint-freq",
         type=count(0),
-        default=500_000,
-        help="checkpoint every so many total env steps, and at the end (0: end only; default 500000)",
+        help="checkpoint every so many total env steps, and at the end (0: end only; default 500000, with --resume "
+        "the card's)",
     )
     parser.add_argument(
         "--vec-env",
         choices=("auto", "batched", "dummy", "subproc"),
-        default="auto",
-        help="auto (default): the batched env (one compiled call steps every robot) for VisoElasticBalance-v0, "
-        "SB3's DummyVecEnv for the residual env; or force batched, dummy or SubprocVecEnv (slower on 2 cores, "
-        "measured)",
+        help="auto (default; with --resume the card's): the batched env (one compiled call steps every robot) for "
+        "VisoElasticBalance-v0, SB3's DummyVecEnv for the residual env; or force batched, dummy or SubprocVecEnv "
+        "(slower on 2 cores, measured)",
     )
     parser.add_argument(
         "--torch-threads",
         type=count(1),
-        default=1,
-        help="torch threads per run (default 1: on 2 shared cores torch's default thread count made PPO "
-        "2.4-10x slower, its threads waiting on each other)",
+        help="torch threads per run (default 1, with --resume the card's: on 2 shared cores torch's default thread "
+        "count made PPO 2.4-10x slower, its threads waiting on each other)",
     )
     parser.add_argument(
         "--progress-bar",
@@ -161,8 +160,8 @@ def train_argv(plan, *, resume: bool = False) -> list[str]:
     if plan.deployment is not None:
         argv += ["--deploy-alpha", repr(plan.deployment["alpha"])]
         argv += ["--deploy-validation-episodes", str(plan.deployment["validation_episodes"])]
-    argv += ["--checkpoint-freq", str(c.checkpoint_freq), "--vec-env", c.vec_env]
-    argv += ["--torch-threads", str(c.torch_threads), "--out", str(c.out)]
+    argv += ["--checkpoint-freq", str(plan.checkpoint_freq), "--vec-env", plan.vec_env]
+    argv += ["--torch-threads", str(plan.torch_threads), "--out", str(c.out)]
     return argv + (["--resume"] if resume else [])
 
 
@@ -305,7 +304,7 @@ def run(args: argparse.Namespace) -> int:
     """Plan every seed's run (all checks), then train them."""
     from train.run import configure_torch
 
-    configure_torch(args.torch_threads)
+    configure_torch(1)  # planning builds envs only; each run sets its own threads (train_run)
     plans = _plans(args)
     if args.jobs > 1 and len(plans) > 1:
         return _run_parallel(plans, args.jobs)
