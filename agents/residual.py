@@ -262,7 +262,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             steps += 1
             # a failed base controller returns all-NaN, which the env takes as its give-up signal; a
             # closed gate gives the base's torques themselves (already in [-1, 1]; no arithmetic on them)
-            total = clip_unit(base + (gate * self.residual_scale) * clip_unit(residual)) if gate > 0.0 else base
+            total = base if gate == 0.0 else clip_unit(base + (gate * self.residual_scale) * clip_unit(residual))
             obs, reward, terminated, truncated = env.step_quiet(total)
             self._obs = obs
             total_reward += reward

@@ -64,7 +64,7 @@ from agents.run_files import (
     checkpoint_steps,
 )
 from train.hyperparameters import ALGORITHMS, Algorithm, Hyperparams, describe, load_hyperparams
-from train.validated_deployment import DEFAULT_ALPHA, DeploymentTracker, tracker_settings
+from train.validated_deployment import DEFAULT_ALPHA, DeploymentTracker, check_rule, tracker_settings
 from viscobal_env import RESIDUAL_ENV_ID
 from viscobal_env.errors import ConfigError
 
@@ -364,13 +364,7 @@ def _deployment_settings(env_id: str, eval_episodes: int, alpha: float | None, v
                 f"({RESIDUAL_ENV_ID}) with eval_episodes >= 2, got {env_id} with eval_episodes {eval_episodes}"
             )
         return None
-    if alpha is not None and not 0.0 < alpha < 1.0:
-        raise ConfigError(f"deploy_alpha must be in (0, 1) (the return interval's 1 - alpha), got {alpha!r}")
-    if validation_episodes is not None and not 1 <= validation_episodes <= eval_episodes - 1:
-        raise ConfigError(
-            f"deploy_validation_episodes must be in [1, {eval_episodes - 1}] (of the {eval_episodes} evaluation "
-            f"episodes; the rest are the test episodes), got {validation_episodes}"
-        )
+    check_rule(eval_episodes, validation_episodes, alpha, prefix="deploy_")
     return tracker_settings(eval_episodes, validation_episodes, DEFAULT_ALPHA if alpha is None else alpha)
 
 

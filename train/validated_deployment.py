@@ -54,8 +54,9 @@ checkpoints of the evaluations must exist (``viscobal train --checkpoint-freq`` 
 the analysis needs only ``eval.jsonl`` and ``card.json``.
 
 **During training** (``DeploymentTracker``): ``viscobal train`` applies the same rule to a
-residual run as its evaluations come (the residual env, at least 2 evaluation episodes, the
-defaults above), so the run directory itself holds what to deploy:
+residual run as its evaluations come (the residual env, at least 2 evaluation episodes; the
+defaults above, or ``--deploy-alpha`` and ``--deploy-validation-episodes``, recorded in the
+run's card), so the run directory itself holds what to deploy:
 
     deployment.jsonl   one line per evaluation: timesteps, the validation verdict (``judge``),
                        deployed_timesteps (None: the base alone) and the deployed policy against
@@ -81,6 +82,7 @@ from pathlib import Path
 
 from agents.run_files import CARD_FILE, CHECKPOINTS_DIR, MODEL_FILE, VECNORMALIZE_FILE, checkpoint_files
 from train.arguments import count
+from viscobal_env.errors import ConfigError
 
 #: The share of a run's evaluation episodes that validate by default (module docstring).
 DEFAULT_VALIDATION_SHARE = 0.7
@@ -173,11 +175,7 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alp
     from train.callbacks import summarize
 
     n = len(base)
-    if not 1 <= validation_episodes < n:
-        raise ValueError(
-            f"validation_episodes must be in [1, {n - 1}] (the run has {n} evaluation episodes), "
-            f"got {validation_episodes}"
-        )
+    check_rule(n, validation_episodes, alpha)
     seeds = [e["seed"] for e in base]
     test = slice(validation_episodes, n)
     evaluations, deployed = [], None
@@ -217,6 +215,25 @@ def deployment(rows: list[dict], base: list[dict], validation_episodes: int, alp
         ),
         "finally_deployed_timesteps": evaluations[-1]["deployed_timesteps"],
     }
+
+
+def check_rule(n_episodes: int, validation_episodes: int | None, alpha: float | None, prefix: str = "") -> None:
+    """Check the rule's settings for ``n_episodes`` evaluation episodes (None: the default).
+
+    Raises:
+        ConfigError: fewer than 2 episodes, alpha outside (0, 1), or a split outside
+            [1, n_episodes - 1]; the message names ``prefix`` + the parameter (``viscobal train``
+            passes "deploy_").
+    """
+    if n_episodes < 2:
+        raise ConfigError(f"n_episodes must be >= 2 evaluation episodes (validation and test), got {n_episodes}")
+    if alpha is not None and not 0.0 < alpha < 1.0:
+        raise ConfigError(f"{prefix}alpha must be in (0, 1) (the return interval's 1 - alpha), got {alpha!r}")
+    if validation_episodes is not None and not 1 <= validation_episodes <= n_episodes - 1:
+        raise ConfigError(
+            f"{prefix}validation_episodes must be in [1, {n_episodes - 1}] (of the {n_episodes} evaluation "
+            f"episodes; the rest are the test episodes), got {validation_episodes}"
+        )
 
 
 def default_validation_episodes(n_episodes: int) -> int:
@@ -327,7 +344,12 @@ def _write_policy(target: Path, model: Path, stats: Path, card: dict, record: di
 
 
 def tracker_settings(n_episodes: int, validation_episodes: int | None = None, alpha: float = DEFAULT_ALPHA) -> dict:
-    """The settings of a ``DeploymentTracker`` (for a run's card): the rule, alpha, the split, its files."""
+    """The settings of a ``DeploymentTracker`` (for a run's card): the rule, alpha, the split, its files.
+
+    Raises:
+        ConfigError: settings ``check_rule`` refuses.
+    """
+    check_rule(n_episodes, validation_episodes, alpha)
     v = default_validation_episodes(n_episodes) if validation_episodes is None else validation_episodes
     return {
         "rule": RULE,
@@ -356,16 +378,9 @@ class DeploymentTracker:
         self, run_dir: Path, make_env, n_episodes: int, save_checkpoint, validation_episodes: int | None = None,
         alpha: float = DEFAULT_ALPHA,
     ) -> None:  # fmt: skip
-        if n_episodes < 2:
-            raise ValueError(f"n_episodes must be >= 2 evaluation episodes (validation and test), got {n_episodes}")
         self.settings = tracker_settings(n_episodes, validation_episodes, alpha)
-        v = self.settings["validation_episodes"]
-        if not 1 <= v < n_episodes:
-            raise ValueError(f"validation_episodes must be in [1, {n_episodes - 1}], got {v}")
         self.run_dir = Path(run_dir)
         self.make_env = make_env
-        self.validation_episodes = v
-        self.alpha = alpha
         self.save_checkpoint = save_checkpoint
         self.log_path = self.run_dir / DEPLOYMENT_LOG
         self.deployed_dir = self.run_dir / DEPLOYED
@@ -408,7 +423,10 @@ class DeploymentTracker:
 
     def _deploy(self, model: Path, stats: Path, steps: int) -> None:
         card = json.loads((self.run_dir / CARD_FILE).read_text())
-        record = _record(self.run_dir, steps, self.alpha, self.validation_episodes, self.settings["test_episodes"])
+        settings = self.settings
+        record = _record(
+            self.run_dir, steps, settings["alpha"], settings["validation_episodes"], settings["test_episodes"]
+        )
         _write_policy(self.deployed_dir, model, stats, card, {**record, "command": card.get("command")})
 
     def _base_episodes(self, seeds: list[int]) -> list[dict]:
@@ -445,7 +463,9 @@ class DeploymentTracker:
         Returns the line appended to ``deployment.jsonl``.
         """
         base = self._base_episodes([e["seed"] for e in row["episodes"]])
-        verdict, deployed, deployed_test = rule_step(base, row, self._deployed, self.validation_episodes, self.alpha)
+        verdict, deployed, deployed_test = rule_step(
+            base, row, self._deployed, self.settings["validation_episodes"], self.settings["alpha"]
+        )
         if verdict["accepted"]:
             model, stats = self.save_checkpoint()
             self._deploy(model, stats, row["timesteps"])
