@@ -171,9 +171,9 @@ def _add_body(terms, sc, o, m, inertia, g, hip_v, shank):
     The body's COM point block starts at ``sc[o]`` (``_point`` layout). Its Jacobian is
     non-zero in columns 0, 1, 2 (the base), then ``hip_v`` (its hip; -1 for the base) and, for a
     shank, ``hip_v + 1`` (its knee); only those products are formed. ``inline="always"``: the
-    call sites pass constants, so the compiler unrolls the loops over known columns (about 1.7x
-    faster than one loop over a column table, with the same operations in the same order, so
-    the same bits).
+    call sites pass constants, so the compiler unrolls the loops over known columns, with the
+    same operations in the same order as the loop over a column table this replaced, so the same
+    bits (README, "bench train" section: the control step before and after).
     """
     gy = sc[o + 16]
     gz = sc[o + 17] + g
@@ -342,6 +342,9 @@ def cholesky_solve(A, b, chol, x):
     """Solve A x = b for a 7x7 symmetric positive-definite A (``chol`` is a 49-entry scratch).
 
     A non-positive pivot yields NaN, which the caller's finiteness check turns into divergence.
+    ``inline="always"``: compiled into the sub-step that calls it (``control_step``), where the
+    call's overhead was measurable; inlining the sub-step's other helpers too gained little and
+    doubled the cold compile time (README, "bench train" section).
     """
     n = 7
     for j in range(n):
