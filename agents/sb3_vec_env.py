@@ -18,29 +18,40 @@ N robots is one compiled call (``viscobal_env.vector_env``). The adapter gives S
   in between;
 - ``seed(s)`` / ``set_options(...)`` apply at the next ``reset`` only (SB3 2.x ``_seeds`` and
   ``_options``), robot i seeded with s + i, so that robot i is the single env reset with seed s + i;
-- rewards as float32, as ``DummyVecEnv``.
+- rewards as float32, as ``DummyVecEnv``;
+- with ``monitor=True``, the episode statistics of SB3's ``Monitor``: at an episode end
+  ``infos[i]["episode"] = {"r": return, "l": length, "t": seconds since construction}`` (float32
+  return and int32 length, accumulated from the returned rewards, plus the
+  ``monitor_info_keywords`` from the final info), one row per episode in ``monitor_filename``
+  (SB3's ``monitor.csv`` format) if given; what ``VecMonitor`` around the adapter gives, without
+  its extra layer per step (``viscobal train`` monitors this way). ``env_is_wrapped(Monitor)``
+  is then True, so that ``evaluate_policy`` reads the returns from ``info["episode"]``.
 
 ``get_attr``, ``set_attr`` and ``env_method`` reach robot i through the vector env's
 ``RobotView`` (its ``factors``, ``np_random``, the shared configuration); ``env_is_wrapped`` is
-False (the robots carry no Gymnasium wrappers: use SB3's ``VecMonitor``/``VecNormalize``).
+False for every other wrapper (the robots carry no Gymnasium wrappers: use SB3's
+``VecNormalize`` and the like around the adapter).
 
 Example:
     >>> from stable_baselines3 import PPO
-    >>> from stable_baselines3.common.vec_env import VecMonitor
-    >>> venv = VecMonitor(SB3VecEnv(16, action_mode="torque_offset"))
+    >>> venv = SB3VecEnv(16, action_mode="torque_offset", monitor=True)
     >>> model = PPO("MlpPolicy", venv).learn(10_000)  # doctest: +SKIP
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode
+from stable_baselines3.common.monitor import Monitor, ResultsWriter
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
-from viscobal_env import MAX_EPISODE_STEPS, validation
+from viscobal_env import ENV_ID, MAX_EPISODE_STEPS, validation
+from viscobal_env.env_core import STATE_INFO_KEYS, STEP_INFO_KEYS
+from viscobal_env.errors import ConfigError
 from viscobal_env.vector_env import VisoElasticBalanceVectorEnv
 
 
@@ -85,6 +96,11 @@ class SB3VecEnv(VecEnv):
             registered 6000), or None.
         info_keys: the single-env info keys to put in ``infos[i]`` (default all).
         step_info: "all" (default) or "ends" (module docstring); ignored with ``venv``.
+        monitor: record SB3 ``Monitor``'s episode statistics in the infos (module docstring).
+        monitor_filename: with ``monitor``, write one row per episode to this CSV file (SB3's
+            ``ResultsWriter``: a ``.monitor.csv`` suffix is added unless the name ends in
+            ``monitor.csv``), or None.
+        monitor_info_keywords: with ``monitor``, final-info keys to copy into each episode record.
         **env_kwargs: the single env's arguments (stiffness_range, noise_probability, ...).
     """
 
@@ -96,8 +112,24 @@ class SB3VecEnv(VecEnv):
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
         info_keys: Sequence[str] | None = None,
         step_info: str = "all",
+        monitor: bool = False,
+        monitor_filename: str | None = None,
+        monitor_info_keywords: Sequence[str] = (),
         **env_kwargs,
     ) -> None:
+        monitor = validation.flag("monitor", monitor)
+        monitor_info_keywords = tuple(monitor_info_keywords)
+        if not monitor and (monitor_filename is not None or monitor_info_keywords):
+            raise ConfigError(
+                "monitor_filename and monitor_info_keywords must come with monitor=True, got monitor=False with "
+                f"monitor_filename={monitor_filename!r}, monitor_info_keywords={monitor_info_keywords!r}"
+            )
+        final_keys = (*STATE_INFO_KEYS, *STEP_INFO_KEYS) if info_keys is None else tuple(info_keys)
+        missing = [key for key in monitor_info_keywords if key not in final_keys]
+        if missing:
+            raise ConfigError(
+                f"monitor_info_keywords must be keys of an episode's final info {list(final_keys)}, got {missing}"
+            )
         if venv is None:
             mode = validation.choice("step_info", step_info, ("all", "ends"))
             venv = VisoElasticBalanceVectorEnv(
@@ -118,6 +150,17 @@ class SB3VecEnv(VecEnv):
         self._actions: np.ndarray | None = None
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
         self._rows = list(range(self.num_envs))
+        self.monitor = monitor
+        self.monitor_info_keywords = monitor_info_keywords
+        self.t_start = time.time()  # the episodes' "t" counts from here [s], as Monitor's
+        self.results_writer = None
+        if monitor and monitor_filename is not None:
+            self.results_writer = ResultsWriter(
+                monitor_filename, header={"t_start": self.t_start, "env_id": ENV_ID},
+                extra_keys=monitor_info_keywords,
+            )  # fmt: skip
+        self._episode_returns = np.zeros(self.num_envs, dtype=np.float32)  # as Monitor's, from the float32 rewards
+        self._episode_lengths = np.zeros(self.num_envs, dtype=np.int32)
 
     # ---- VecEnv API ---------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
@@ -136,6 +179,8 @@ class SB3VecEnv(VecEnv):
                 self.reset_infos[i] = unbatch_infos(infos, [i])[0]
         self._reset_seeds()
         self._reset_options()
+        self._episode_returns[:] = 0.0
+        self._episode_lengths[:] = 0
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -146,10 +191,13 @@ class SB3VecEnv(VecEnv):
         """One step of every robot; same-step autoreset with SB3's info keys (module docstring)."""
         obs, rewards, terminated, truncated, infos = self.venv.step(self._actions)
         dones = terminated | truncated
+        rewards = rewards.astype(np.float32)
         if self.venv.step_info == "none":  # "ends": only the ended episodes' final infos
             out = [{"TimeLimit.truncated": False} for _ in self._rows]
-            for end in self.venv.episode_ends:
+            ended = []
+            for end in self.venv.episode_ends:  # the robots done, in order
                 i = end.robot
+                ended.append(i)
                 final = end.final_info
                 if self.info_keys is not None:
                     final = {key: final[key] for key in self.info_keys if key in final}
@@ -157,12 +205,19 @@ class SB3VecEnv(VecEnv):
                 final["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
                 out[i] = final
                 self.reset_infos[i] = end.reset_info
-            return obs, rewards.astype(np.float32), dones, out
+        else:
+            ended = [int(i) for i in np.flatnonzero(dones)] if dones.any() else []
+            out = self._step_infos(infos, dones, ended, terminated, truncated)
+        if self.monitor:
+            self._record_episodes(rewards, ended, out)
+        return obs, rewards, dones, out
+
+    def _step_infos(self, infos, dones, ended, terminated, truncated) -> list[dict]:
+        """``step_info="all"``: per-robot infos from the vector info, the final infos of the robots ``ended``."""
         # the top level of a vector info: the step or reset info of each robot, and the final_* entries
         robot_keys = [key for key in infos if key not in ("final_obs", "final_info")]
         out = unbatch_infos(infos, self._rows, self.info_keys or robot_keys)
-        if dones.any():
-            ended = [int(i) for i in np.flatnonzero(dones)]
+        if ended:
             finals = unbatch_infos(infos["final_info"], ended, self.info_keys)
             resets = unbatch_infos(infos, ended, robot_keys)
             for i, final, reset_info in zip(ended, finals, resets, strict=True):
@@ -173,10 +228,30 @@ class SB3VecEnv(VecEnv):
         for i in range(self.num_envs):
             if not dones[i]:
                 out[i]["TimeLimit.truncated"] = False
-        return obs, rewards.astype(np.float32), dones, out
+        return out
+
+    def _record_episodes(self, rewards: np.ndarray, ended: list[int], infos: list[dict]) -> None:
+        """``monitor``: count this step in each episode; Monitor's ``episode`` record in the infos of ``ended``."""
+        self._episode_returns += rewards
+        self._episode_lengths += 1
+        for i in ended:
+            info = infos[i]
+            episode = {
+                "r": self._episode_returns[i], "l": self._episode_lengths[i],
+                "t": round(time.time() - self.t_start, 6),
+            }  # fmt: skip
+            for key in self.monitor_info_keywords:
+                episode[key] = info[key]
+            info["episode"] = episode
+            self._episode_returns[i] = 0.0
+            self._episode_lengths[i] = 0
+            if self.results_writer is not None:
+                self.results_writer.write_row(episode)
 
     def close(self) -> None:
-        """Close the vector env."""
+        """Close the monitor file and the vector env."""
+        if self.results_writer is not None:
+            self.results_writer.close()
         self.venv.close()
 
     def get_images(self) -> Sequence[np.ndarray | None]:
@@ -201,5 +276,6 @@ class SB3VecEnv(VecEnv):
         ]
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        """False for every robot: no Gymnasium wrapper sits between SB3 and the batch."""
-        return [False for _ in self._get_indices(indices)]
+        """With ``monitor``, as for envs in SB3's ``Monitor`` (the adapter records its statistics); else False."""
+        wrapped = self.monitor and issubclass(Monitor, wrapper_class)
+        return [wrapped for _ in self._get_indices(indices)]

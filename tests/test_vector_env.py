@@ -249,6 +249,42 @@ def test_reset_mask_disabled_autoreset_and_bad_actions():
         venv.reset(options={"stiffness": -1.0})
 
 
+@pytest.mark.parametrize(
+    "as_given",
+    [
+        lambda a: a.astype(np.float32),  # the compiled copy and check
+        lambda a: np.asfortranarray(a.astype(np.float32)),  # not C-contiguous: NumPy's copy
+        lambda a: a.astype(np.float16),  # a dtype the compiled copy does not take
+        lambda a: a.tolist(),  # not an array: validated, then copied
+    ],
+    ids=["float32", "fortran-order", "float16", "list"],
+)
+def test_every_way_of_passing_actions_steps_and_checks_alike(as_given):
+    """The compiled action copy (float32/64 C arrays) and NumPy's (the rest) give the same steps and errors."""
+    actions = _actions(40, 3, seed=4, give_up=[(7, 1)]).astype(np.float16).astype(np.float64)  # float16-exact
+    actions[20:, 2, 3] = np.nan  # robot 1 gives up (an all-NaN row) at step 7; a partial NaN row for robot 2 at 20
+    reference = VisoElasticBalanceVectorEnv(3, **RANDOMISED)
+    given = VisoElasticBalanceVectorEnv(3, **RANDOMISED)
+    ref_obs, _ = reference.reset(seed=2)
+    obs, _ = given.reset(seed=2)
+    assert np.array_equal(obs, ref_obs)
+    for t in range(20):
+        ref = reference.step(actions[t])
+        mine = given.step(as_given(actions[t]))
+        for a, b in zip(ref[:4], mine[:4], strict=True):
+            assert np.array_equal(a, b), t
+        assert mine[2].tolist() == [False, t == 7, False]
+        if t == 8:  # robot 1 was reset into a new episode (its action ignored)
+            assert mine[4]["_termination_reason"].tolist() == [True, False, True]
+    assert np.array_equal(reference.core.x, given.core.x)
+    with pytest.raises(ValueError, match=r"actions\[2\] must be finite .* got \[.*nan\]"):
+        given.step(as_given(actions[20]))
+    inf = actions[21].copy()
+    inf[0, 0] = np.inf
+    with pytest.raises(ValueError, match=r"actions\[0\] must be finite .* got \[inf, "):
+        given.step(as_given(inf))
+
+
 def test_the_time_limit_and_robot_attributes():
     venv = gym.make_vec(
         ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", max_episode_steps=3, scenario="stiff"
@@ -360,6 +396,68 @@ def test_sb3_adapter_is_n_single_envs_with_same_step_autoreset(step_info):
                 assert mine == {}, (t, i)
             assert np.array_equal(obs[i], o), (t, i)
     assert ends >= 8
+
+
+@pytest.mark.parametrize("step_info", ["ends", "all"])
+def test_sb3_adapter_monitor_is_sb3_vec_monitor_without_the_layer(step_info, tmp_path):
+    """monitor=True gives VecMonitor's episode records and monitor.csv rows (all but the clock), and says so."""
+    import warnings
+
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.sb3_vec_env import SB3VecEnv
+
+    keywords = ("episode_state_cost", "termination_reason")
+    mine = SB3VecEnv(
+        4, step_info=step_info, monitor=True, monitor_filename=str(tmp_path / "mine"), monitor_info_keywords=keywords,
+        **RANDOMISED,
+    )  # fmt: skip
+    theirs = VecMonitor(SB3VecEnv(4, step_info=step_info, **RANDOMISED), str(tmp_path / "theirs"), keywords)
+    assert mine.env_is_wrapped(Monitor) == [True] * 4 and mine.env_is_wrapped(gym.Wrapper) == [True] * 4
+    assert theirs.venv.env_is_wrapped(Monitor) == [False] * 4
+    for venv in (mine, theirs):
+        venv.seed(3)
+        venv.reset()
+    records = 0
+    for t, acts in enumerate(_actions(700, 4, seed=8, give_up=[(30, 1)])):
+        _, _, dones, infos = mine.step(acts)
+        _, _, their_dones, their_infos = theirs.step(acts)
+        assert np.array_equal(dones, their_dones), t
+        for i in range(4):
+            assert ("episode" in infos[i]) is bool(dones[i]) is ("episode" in their_infos[i]), (t, i)
+            if dones[i]:
+                records += 1
+                ours, ref = dict(infos[i]["episode"]), dict(their_infos[i]["episode"])
+                assert 0 <= ours.pop("t") < 60 and ref.pop("t") >= 0
+                assert ours == ref and type(ours["r"]) is type(ref["r"]) is np.float32, (t, i)
+                assert type(ours["l"]) is type(ref["l"]) is np.int32
+    assert records >= 8
+    mine.close()
+    theirs.close()
+    rows = [(tmp_path / f"{name}.monitor.csv").read_text().splitlines() for name in ("mine", "theirs")]
+    assert rows[0][1] == rows[1][1] == "r,l,t,episode_state_cost,termination_reason"
+    assert len(rows[0]) == len(rows[1]) == records + 2
+    without_clock = [[line.split(",")[:2] + line.split(",")[3:] for line in r[2:]] for r in rows]
+    assert without_clock[0] == without_clock[1]
+    with warnings.catch_warnings(record=True) as caught:  # VecMonitor around it knows it would overwrite the records
+        warnings.simplefilter("always")
+        VecMonitor(SB3VecEnv(1, monitor=True))
+    assert any("already wrapped with a `Monitor`" in str(w.message) for w in caught)
+
+
+def test_sb3_adapter_refuses_monitor_settings_it_cannot_honour():
+    from agents.sb3_vec_env import SB3VecEnv
+    from viscobal_env.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="must come with monitor=True, got monitor=False"):
+        SB3VecEnv(1, monitor_filename="monitor.csv")
+    with pytest.raises(ConfigError, match=r"must be keys of an episode's final info .* \['cost'\]"):
+        SB3VecEnv(1, monitor=True, monitor_info_keywords=("episode_state_cost", "cost"))
+    with pytest.raises(ConfigError, match=r"final info \['fell'\], got \['episode_steps'\]"):
+        SB3VecEnv(1, monitor=True, info_keys=("fell",), monitor_info_keywords=("episode_steps",))
+    with pytest.raises(ConfigError, match="monitor must be"):
+        SB3VecEnv(1, monitor="yes")
 
 
 def test_sb3_adapter_learns_and_normalises():

@@ -33,9 +33,10 @@ one thread); a resumed run is not bit-identical to an uninterrupted one (a PPO r
 the checkpoint restarts, the generators restart).
 
 Vectorisation (``vec_env``): "auto" (default) trains ``VisoElasticBalance-v0`` on the batched
-env (``agents.sb3_vec_env.SB3VecEnv`` in a ``VecMonitor``: one compiled call steps every robot,
-robot i the single env reset with seed base + i, as ``DummyVecEnv``'s env i) and every other
-env id, or an entry with an ``env_wrapper``, on a ``DummyVecEnv``. Measured on this project's
+env (``agents.sb3_vec_env.SB3VecEnv``, which records SB3's Monitor statistics itself: one
+compiled call steps every robot, robot i the single env reset with seed base + i, as
+``DummyVecEnv``'s env i) and every other env id, or an entry with an ``env_wrapper``, on a
+``DummyVecEnv``. Measured on this project's
 2-core machines with the shipped PPO settings (n_envs 8), rollout collection per env step:
 ~60 us batched (``viscobal bench train``), ~110 us DummyVecEnv, ~420 us SubprocVecEnv (whose
 pipe round trip per step costs more than the env step it would parallelise); "batched",
@@ -414,7 +415,7 @@ def vec_env_kind(plan: Plan) -> str:
 def _vec_env(plan: Plan, monitor_dir: Path):
     """The training VecEnv (Monitor on each env, the entry's wrapper), not yet normalised."""
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     hp = plan.hyperparams
     kind = vec_env_kind(plan)
@@ -426,11 +427,14 @@ def _vec_env(plan: Plan, monitor_dir: Path):
         limit = env_kwargs.pop("max_episode_steps", MAX_EPISODE_STEPS)
         info_keywords = tuple(hp.monitor_kwargs.get("info_keywords", ()))
         try:
-            venv = SB3VecEnv(plan.n_envs, max_episode_steps=limit, step_info="ends", **env_kwargs)
+            venv = SB3VecEnv(
+                plan.n_envs, max_episode_steps=limit, step_info="ends", monitor=True,
+                monitor_filename=str(monitor_dir / "monitor.csv"), monitor_info_keywords=info_keywords, **env_kwargs,
+            )  # fmt: skip
         except TypeError as exc:
             raise ConfigError(f"--env-kwargs: {plan.env_id} does not take these arguments: {exc}") from None
         venv.seed(env_seed_base(plan.config.seed, plan.segment))
-        return VecMonitor(venv, filename=str(monitor_dir / "monitor.csv"), info_keywords=info_keywords)
+        return venv
     return make_vec_env(
         functools.partial(make_env, plan.env_id),
         n_envs=plan.n_envs,

@@ -5,8 +5,8 @@ ppo.yml``: VecNormalize, 256 steps per env per rollout, 10 epochs of 256-sample 
 256x256 MLPs; torch as ``viscobal train`` sets it: one thread, no distribution argument
 checks) with n_envs = 8 on the env's default settings (one 1 ms control step per env step), so
 the Hopper-v5 lines differ from ours only by the env and its vectorisation: ours run on the
-batched env as ``viscobal train`` does (``SB3VecEnv`` with ``step_info="ends"`` in a
-``VecMonitor``), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
+batched env as ``viscobal train`` does (``SB3VecEnv`` with ``step_info="ends"``, recording
+SB3's Monitor statistics itself), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
 times ``model.collect_rollouts`` over one rollout (8 x 256 env steps, policy forward included,
 no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one rollout (collection plus
 the PPO update). Each run is one rollout, divided by its env steps; every model is warmed up by
@@ -18,7 +18,9 @@ built first and then take turns, one rollout each per round (floor, ours, Hopper
 and likewise the two learn lines, so that a slow spell of the machine (the floor has been seen
 to move between 75 and 125 us per step from one run to the next) falls on all of them alike
 instead of on whichever line happened to run then. Each Hopper line carries ``x_ours``, its
-median over our line's: the ratio the issue's acceptance asks about.
+median over our line's: the ratio the issue's acceptance asks about. The Hopper rollout line also
+carries ``x_free_env``, its median over the floor's: the ``x_ours`` an env that cost nothing would
+score in the same run, the ceiling of ``x_ours`` (SB3's own work per step is in both lines).
 """
 
 from __future__ import annotations
@@ -33,14 +35,12 @@ N_ENVS = 8
 
 
 def _viscobal_vec_env():
-    """8 robots of ``VisoElasticBalance-v0`` on the batched env, seeded 0..7, as ``viscobal train``."""
-    from stable_baselines3.common.vec_env import VecMonitor
-
+    """8 robots of ``VisoElasticBalance-v0`` on the batched env, seeded 0..7, monitored, as ``viscobal train``."""
     from agents.sb3_vec_env import SB3VecEnv
 
-    venv = SB3VecEnv(N_ENVS, step_info="ends")
+    venv = SB3VecEnv(N_ENVS, step_info="ends", monitor=True)
     venv.seed(0)
-    return VecMonitor(venv)
+    return venv
 
 
 def _null_vec_env():
@@ -164,20 +164,22 @@ def bench_ppo_rollouts(runs: int) -> dict:
         "hopper_ppo_rollout_step_n8": _hopper_vec_env,
     }
     times = _interleaved(makers, _rollout_time, max(3, runs // 6))
-    return _with_ratio(times, "hopper_ppo_rollout_step_n8", "ppo_rollout_step_n8")
+    hopper = "hopper_ppo_rollout_step_n8"
+    return _with_ratios(times, hopper, {"x_ours": "ppo_rollout_step_n8", "x_free_env": "ppo_policy_overhead_step_n8"})
 
 
 def bench_ppo_learns(runs: int) -> dict:
     """A whole PPO ``learn`` of one rollout per env step on ``VisoElasticBalance-v0`` and Hopper-v5, interleaved."""
     makers = {"ppo_learn_step_n8": _viscobal_vec_env, "hopper_ppo_learn_step_n8": _hopper_vec_env}
     times = _interleaved(makers, _learn_time, max(3, runs // 20))
-    return _with_ratio(times, "hopper_ppo_learn_step_n8", "ppo_learn_step_n8")
+    return _with_ratios(times, "hopper_ppo_learn_step_n8", {"x_ours": "ppo_learn_step_n8"})
 
 
-def _with_ratio(times: dict[str, list[float]], hopper: str, ours: str) -> dict:
-    """``times`` with the Hopper line's extra field ``x_ours``: its median over our line's median."""
-    ratio = statistics.median(times[hopper]) / statistics.median(times[ours])
-    return {**times, hopper: (times[hopper], {"x_ours": round(ratio, 3)})}
+def _with_ratios(times: dict[str, list[float]], hopper: str, over: dict[str, str]) -> dict:
+    """``times`` with the Hopper line's extra fields: per field of ``over``, its median over that line's median."""
+    hopper_median = statistics.median(times[hopper])
+    fields = {field: round(hopper_median / statistics.median(times[line]), 3) for field, line in over.items()}
+    return {**times, hopper: (times[hopper], fields)}
 
 
 #: Each entry gives several lines, measured together (module docstring); their names are its keys.

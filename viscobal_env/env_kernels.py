@@ -376,6 +376,31 @@ def env_batch_step(p, sp, x, terms, actions, mask, work, obs, out, obs32, limits
             )
 
 
+#: ``load_actions``'s flags: some action entry is NaN or infinite; some robot has no episode.
+ACTIONS_NONFINITE, ACTIONS_PENDING = 1, 2
+
+
+@kernel
+def load_actions(src, dst, pending):
+    """Copy the vector env's (N, 4) actions ``src`` (float32 or float64) into its float64 buffer ``dst``.
+
+    Returns what the step must look into before stepping: 0 if every entry is finite and no
+    ``pending[i]`` is set (the common case), else the sum of ``ACTIONS_NONFINITE`` (some entry is
+    NaN or infinite) and ``ACTIONS_PENDING`` (some robot has no episode). One compiled call in
+    place of NumPy's copy, finiteness test and two reductions.
+    """
+    flags = 0
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            value = np.float64(src[i, j])
+            dst[i, j] = value
+            if not np.isfinite(value):
+                flags |= ACTIONS_NONFINITE
+        if pending[i]:
+            flags |= ACTIONS_PENDING
+    return flags
+
+
 @kernel
 def vector_step_outcomes(out, stepped, live, decisions, max_steps, rewards, terminated, truncated, done):
     """The vector env's per-robot results of a step, in one pass after ``env_batch_step``.

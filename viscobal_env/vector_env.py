@@ -67,6 +67,9 @@ from viscobal_env.errors import ConfigError
 from viscobal_env.layout import OBS_HIGH, OBS_LOW
 from viscobal_env.randomization import check_options
 
+#: Action dtypes ``env_kernels.load_actions`` takes (others are converted by NumPy).
+_KERNEL_ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
 
 class EpisodeEnd(NamedTuple):
     """An episode that ended in the last step (``step_info="none"``, SAME_STEP mode): the single env's results."""
@@ -281,25 +284,36 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         self._decisions[i] = 0
 
     # ---- step -------------------------------------------------------------------------------------
-    def _load_actions(self, actions) -> np.ndarray:
-        """Copy ``actions`` into the core's (N, 4) float64 buffer (checked like the single env's)."""
-        buf = self.core.actions
+    def _load_actions(self, actions) -> int:
+        """Copy ``actions`` into the core's (N, 4) float64 buffer (checked like the single env's).
+
+        Returns ``env_kernels.load_actions``'s flags: 0 unless some entry is not finite or some
+        robot has no episode, the cases ``step`` looks into.
+        """
+        buf, pending = self.core.actions, self._needs_reset
+        if (
+            type(actions) is np.ndarray and actions.dtype in _KERNEL_ACTION_DTYPES and actions.shape == buf.shape
+            and actions.flags.c_contiguous
+        ):  # fmt: skip
+            return ek.load_actions(actions, buf, pending)  # a policy's float array
         if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == buf.shape:
-            np.copyto(buf, actions)  # a policy's float array (float16/32/64 convert exactly)
+            np.copyto(buf, actions)  # other float dtypes and layouts (float16 converts exactly)
         else:
             np.copyto(buf, validation.real_array("actions", actions, buf.shape, "joint torques in [-1, 1]"))
-        return buf
+        finite = bool(np.isfinite(buf).all())
+        return (0 if finite else ek.ACTIONS_NONFINITE) | (ek.ACTIONS_PENDING if pending.any() else 0)
 
     def step(self, actions):
         """One env step of every robot (module docstring: autoreset, give-up, info)."""
         if not self._started:
             raise RuntimeError("call reset() before step()")
         core = self.core
-        acts = self._load_actions(actions)
-        pending = self._needs_reset
+        flags = self._load_actions(actions)
+        acts = core.actions
         resetting = self._none
         live = core.all_robots
-        if pending.any():
+        if flags & ek.ACTIONS_PENDING:
+            pending = self._needs_reset
             if self.autoreset_mode != AutoresetMode.NEXT_STEP:
                 raise RuntimeError(
                     f"robots {np.flatnonzero(pending).tolist()} have no episode (ended or never reset): reset them "
@@ -308,7 +322,7 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
             resetting = pending.copy()
             live = ~resetting
         stepped, gave_up = live, self._none
-        if not np.isfinite(acts).all():
+        if flags & ek.ACTIONS_NONFINITE:
             finite = np.isfinite(acts).all(axis=1)
             nan_rows = np.isnan(acts).all(axis=1)
             bad = live & ~finite & ~nan_rows
