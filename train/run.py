@@ -36,11 +36,10 @@ Vectorisation (``vec_env``): "auto" (default) trains ``VisoElasticBalance-v0`` o
 env (``agents.sb3_vec_env.SB3VecEnv``, which records SB3's Monitor statistics itself: one
 compiled call steps every robot, robot i the single env reset with seed base + i, as
 ``DummyVecEnv``'s env i) and every other env id, or an entry with an ``env_wrapper``, on a
-``DummyVecEnv``. Measured on this project's
-2-core machines with the shipped PPO settings (n_envs 8), rollout collection per env step:
-~60 us batched (``viscobal bench train``), ~110 us DummyVecEnv, ~420 us SubprocVecEnv (whose
-pipe round trip per step costs more than the env step it would parallelise); "batched",
-"dummy" and "subproc" force one.
+``DummyVecEnv``. Measured on this project's 2-core machines with the shipped PPO settings
+(n_envs 8), rollout collection per env step: ~60 us batched (``viscobal bench train``), ~110 us
+DummyVecEnv, ~420 us SubprocVecEnv (whose pipe round trip per step costs more than the env
+step it would parallelise); "batched", "dummy" and "subproc" force one.
 """
 
 from __future__ import annotations

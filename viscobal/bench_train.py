@@ -6,10 +6,10 @@ ppo.yml``: VecNormalize, 256 steps per env per rollout, 10 epochs of 256-sample 
 checks) with n_envs = 8 on the env's default settings (one 1 ms control step per env step), so
 the Hopper-v5 lines differ from ours only by the env and its vectorisation: ours run on the
 batched env as ``viscobal train`` does (``SB3VecEnv`` with ``step_info="ends"``, recording
-SB3's Monitor statistics itself), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs. ``*_rollout_step_n8``
-times ``model.collect_rollouts`` over one rollout (8 x 256 env steps, policy forward included,
-no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one rollout (collection plus
-the PPO update). Each run is one rollout, divided by its env steps; every model is warmed up by
+SB3's Monitor statistics itself), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs.
+``*_rollout_step_n8`` times ``model.collect_rollouts`` over one rollout (8 x 256 env steps,
+policy forward included, no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one
+rollout (collection plus the PPO update). Each run is one rollout, divided by its env steps; every model is warmed up by
 one ``learn`` first. ``ppo_policy_overhead_step_n8`` is the floor all share: the same rollout
 collection on an env that costs nothing (a fixed observation, never done).
 
