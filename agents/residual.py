@@ -342,6 +342,15 @@ class VisoElasticBalanceResidualEnv(gym.Env):
         """The base env's control period [s]."""
         return self.inner.env.control_period
 
+    @property
+    def randomization(self):
+        """The base env's ``Randomization`` (the grounds and conditions the residual meets)."""
+        return self.inner.env.randomization
+
+    def set_randomization(self, **changes):
+        """The base env's ``set_randomization``: change the randomisation from the next reset on."""
+        return self.inner.env.set_randomization(**changes)
+
     def reset(self, *, seed: int | None = None, options=None):
         """Reset the base env (seeded) and the base controller."""
         super().reset(seed=seed)

@@ -28,7 +28,9 @@ N robots is one compiled call (``viscobal_env.vector_env``). The adapter gives S
   is then True, so that ``evaluate_policy`` reads the returns from ``info["episode"]``.
 
 ``get_attr``, ``set_attr`` and ``env_method`` reach robot i through the vector env's
-``RobotView`` (its ``factors``, ``np_random``, the shared configuration); ``env_is_wrapped`` is
+``RobotView`` (its ``factors``, ``np_random``, the shared configuration), except
+``env_method("set_randomization", ...)``, which changes the randomisation all robots share (once,
+for all of them: a curriculum); ``env_is_wrapped`` is
 False for every other wrapper (the robots carry no Gymnasium wrappers: use SB3's
 ``VecNormalize`` and the like around the adapter).
 
@@ -53,6 +55,9 @@ from viscobal_env import ENV_ID, MAX_EPISODE_STEPS, validation
 from viscobal_env.env_core import STATE_INFO_KEYS, STEP_INFO_KEYS
 from viscobal_env.errors import ConfigError
 from viscobal_env.vector_env import VisoElasticBalanceVectorEnv
+
+#: Methods of the vector env's shared settings, which ``env_method`` calls once for all robots.
+SHARED_METHODS = ("set_randomization",)
 
 
 def unbatch_infos(infos: dict[str, Any], rows: Sequence[int], keys: Sequence[str] | None = None) -> list[dict]:
@@ -270,10 +275,21 @@ class SB3VecEnv(VecEnv):
             setattr(self.venv.robots[i], attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
-        """Call ``method_name`` of each robot of ``indices`` (``RobotView``)."""
-        return [
-            getattr(self.venv.robots[i], method_name)(*method_args, **method_kwargs) for i in self._get_indices(indices)
-        ]
+        """Call ``method_name`` of each robot of ``indices`` (``RobotView``).
+
+        A method of the robots' shared settings (``SHARED_METHODS``: ``set_randomization``) is
+        called once, on the vector env, and only for every robot (``indices`` None or all of them).
+        """
+        rows = list(self._get_indices(indices))
+        if method_name in SHARED_METHODS:
+            if sorted(rows) != self._rows:
+                raise ConfigError(
+                    f"{method_name} changes a setting the batched env's robots share: indices must be None or all "
+                    f"{self.num_envs} robots, got {rows}"
+                )
+            result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+            return [result for _ in rows]
+        return [getattr(self.venv.robots[i], method_name)(*method_args, **method_kwargs) for i in rows]
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
         """With ``monitor``, as for envs in SB3's ``Monitor`` (the adapter records its statistics); else False."""

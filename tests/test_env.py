@@ -607,6 +607,50 @@ def test_noisy_condition_arguments_are_checked(kwargs, message):
     assert message in str(err.value)
 
 
+def test_set_randomization_is_a_curriculum_that_draws_as_the_constructor_would():
+    """From the next reset on, the env draws as one built with the new settings (same seed, same bits)."""
+    env = VisoElasticBalanceEnv(noise_probability=0.5, push_probability=0.3)
+    obs, _ = env.reset(seed=4)
+    before = env.factors
+    new = env.set_randomization(stiffness_range=(0.2, 0.4), noise_probability=1.0)
+    assert env.randomization is new and new.stiffness_range == (0.2, 0.4) and new.push_probability == 0.3
+    env.step(np.zeros(4))
+    assert env.factors == before  # the episode under way keeps its factors
+    built = VisoElasticBalanceEnv(stiffness_range=(0.2, 0.4), noise_probability=1.0, push_probability=0.3)
+    for seed in (7, 8):
+        obs, info = env.reset(seed=seed)
+        ref_obs, ref_info = built.reset(seed=seed)
+        assert np.array_equal(obs, ref_obs) and info["factors"] == ref_info["factors"]
+        assert 0.2 <= env.factors.stiffness <= 0.4 and env.factors.noise
+    for changes, message in [
+        (dict(stiffness_range=(0.2, 400.0)), "stiffness_range must be a (min, max) pair with 0.0001 <= min"),
+        (dict(noise_probability=2), "noise_probability must be"),
+        (dict(stiffnes_range=(0.2, 0.4)), "set_randomization's arguments must be fields of Randomization"),
+    ]:
+        with pytest.raises(ValueError) as err:
+            env.set_randomization(**changes)
+        assert message in str(err.value) and env.randomization is new  # a refused change changes nothing
+    paper = VisoElasticBalanceEnv(scenario="soft")
+    with pytest.raises(ValueError, match=r"scenario='soft' fixes .* do not also pass \['stiffness_range'\]"):
+        paper.set_randomization(stiffness_range=(0.1, 1.0))
+    paper.set_randomization(scenario=None, stiffness_range=(0.1, 0.1))
+    paper.reset(seed=0)
+    # a degenerate log-uniform range draws exp(log(0.1)): 0.1 to the last bit or two
+    assert paper.factors.stiffness == pytest.approx(0.1, rel=1e-15) and paper.factors.scenario is None
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_set_randomization_reaches_every_env_of_an_sb3_vec_env(env_id):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env(env_id, n_envs=2, seed=0, env_kwargs=dict(episode_duration=0.02))
+    assert venv.env_method("set_randomization", stiffness_range=(0.3, 0.3))[0].stiffness_range == (0.3, 0.3)
+    venv.reset()
+    assert [infos["factors"]["stiffness"] for infos in venv.reset_infos] == [0.3, 0.3]
+    assert venv.env_method("get_wrapper_attr", "randomization")[1].stiffness_range == (0.3, 0.3)
+    venv.close()
+
+
 def test_the_residual_base_estimates_through_the_ekf_in_noisy_episodes_only():
     env = gym.make("VisoElasticBalanceResidual-v0", noise_probability=0.5, episode_duration=0.05)
     seen = {}

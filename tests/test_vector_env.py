@@ -460,6 +460,35 @@ def test_sb3_adapter_refuses_monitor_settings_it_cannot_honour():
         SB3VecEnv(1, monitor="yes")
 
 
+def test_set_randomization_changes_every_robot_of_the_batch_from_its_next_reset():
+    """The batch's robots share one randomisation; robot i then draws as the single env with the same change."""
+    from agents.sb3_vec_env import SB3VecEnv
+    from viscobal_env.errors import ConfigError
+
+    venv = SB3VecEnv(3, step_info="ends", monitor=True, episode_duration=0.003)
+    venv.seed(20)
+    venv.reset()
+    with pytest.raises(ConfigError, match=r"indices must be None or all 3 robots, got \[0, 2\]"):
+        venv.env_method("set_randomization", stiffness_range=(0.5, 0.5), indices=[0, 2])
+    assert venv.venv.randomization.stiffness_range == (0.01, 1.0)  # refused: nothing changed
+    result = venv.env_method("set_randomization", stiffness_range=(0.2, 0.4), noise_probability=1.0)
+    assert len(result) == 3 and all(r is venv.venv.randomization for r in result)
+    singles = [gym.make(ENV_ID, episode_duration=0.003) for _ in range(3)]
+    for i, env in enumerate(singles):
+        env.reset(seed=20 + i)
+        env.unwrapped.set_randomization(stiffness_range=(0.2, 0.4), noise_probability=1.0)
+    for _ in range(3):  # the episodes under way end; every robot starts its next under the new settings
+        obs, _, dones, infos = venv.step(np.zeros((3, 4), dtype=np.float32))
+    assert dones.all()
+    for i, env in enumerate(singles):
+        for _ in range(3):
+            env.step(np.zeros(4, dtype=np.float32))
+        o, info = env.reset()
+        assert np.array_equal(obs[i], o)
+        assert venv.reset_infos[i]["factors"] == info["factors"] and info["factors"]["noise"]
+        assert 0.2 <= info["factors"]["stiffness"] <= 0.4
+
+
 def test_sb3_adapter_learns_and_normalises():
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize

@@ -129,7 +129,10 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
     that factor; flags must be bools and numbers real (NumPy scalars included); anything else
     raises ``ValueError`` naming the argument, its range and unit, and the value given. The
     ranges become a ``Randomization`` (``env.randomization``); each episode's draw is an
-    ``EpisodeFactors`` (``env.factors``).
+    ``EpisodeFactors`` (``env.factors``). ``env.unwrapped.set_randomization(**changes)`` changes
+    some of them from the next reset on, checked alike (a curriculum; from SB3,
+    ``vec_env.env_method("set_randomization", stiffness_range=(0.1, 1.0))``): the env then draws
+    as one built with the new settings.
     ``reset(options=...)`` fixes any factor: ``scenario`` (a name of
     ``viscobal_env.scenarios.SCENARIOS``, e.g. "soft-noisy"), ``stiffness``,
     ``damping_ratio``, ``friction``, ``noise`` (bool), ``noise_scale``, ``torque_filter``
@@ -166,7 +169,8 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
       ``filter_with_noise`` and ``coulomb_probability``, for a training distribution that covers
       the paper's noisy conditions (the draws of existing settings are unchanged). Then
       ``step_quiet``, ``last_step_info`` and ``last_reward_terms`` for wrappers that step the
-      env every millisecond (``step`` unchanged).
+      env every millisecond (``step`` unchanged). Then ``set_randomization`` for curricula (the
+      draws of a given randomisation unchanged).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}

@@ -19,6 +19,7 @@ terminations and info are therefore the same bits whichever of them runs it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -38,6 +39,7 @@ from viscobal_env.actions import (
     reset_action_state,
 )
 from viscobal_env.config import CONTROL_PERIOD, SimConfig
+from viscobal_env.errors import ConfigError
 from viscobal_env.falls import FallCriteria
 from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
@@ -88,9 +90,30 @@ def noise_parameters(scale: float, contact_stiffness: float) -> np.ndarray:
 
 
 class TaskAttributes:
-    """The task settings of an env built on a ``RobotBatch`` (``self.core``), read-only."""
+    """The task settings of an env built on a ``RobotBatch`` (``self.core``).
+
+    Read-only, but for the randomisation, which ``set_randomization`` may change between episodes.
+    """
 
     core: RobotBatch
+
+    def set_randomization(self, **changes: Any) -> Randomization:
+        """Change the domain randomisation from the next reset on (a curriculum); returns the new one.
+
+        ``changes`` are fields of ``Randomization`` (``stiffness_range=(0.1, 1.0)``,
+        ``noise_probability=0.5``, ``scenario=None``, ...); the other fields keep their values.
+        They are checked as the constructor's arguments are (a ``ConfigError`` names the field,
+        its range and unit, and the value, and leaves the randomisation as it was). Episodes
+        under way keep their factors; a robot's next draw uses the new settings with its own
+        generator, in the same order as ever. A batched env's robots share one randomisation.
+        From SB3: ``vec_env.env_method("set_randomization", stiffness_range=(0.1, 1.0))``.
+        """
+        fields = [f.name for f in dataclasses.fields(Randomization)]
+        unknown = sorted(set(changes) - set(fields))
+        if unknown:
+            raise ConfigError(f"set_randomization's arguments must be fields of Randomization {fields}, got {unknown}")
+        self.core.randomization = dataclasses.replace(self.core.randomization, **changes)
+        return self.core.randomization
 
     randomization = property(lambda self: self.core.randomization, doc="The ``Randomization``.")
     reward = property(lambda self: self.core.reward, doc="The ``Reward``.")

@@ -16,7 +16,9 @@ Registered as the vector entry point of ``VisoElasticBalance-v0`` (and its alias
 ``episode_duration``, as the unwrapped single env).
 
 Seeding: ``reset(seed=s)`` seeds robot i with s + i, ``reset(seed=[s0, s1, ...])`` each with
-its own (None: keep the robot's generator), as Gymnasium's ``SyncVectorEnv`` does.
+its own (None: keep the robot's generator), as Gymnasium's ``SyncVectorEnv`` does. The robots
+share one ``randomization``; ``set_randomization`` changes it for all of them from their next
+reset on, and robot i then draws as the single env with the same change.
 
 Autoreset (``metadata["autoreset_mode"]``, the ``autoreset_mode`` argument):
 
