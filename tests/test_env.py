@@ -687,6 +687,36 @@ def _assert_same_info(expected: dict, got: dict) -> None:
             assert type(got[key]) is type(value) and got[key] == value, (key, value, got[key])
 
 
+@pytest.mark.parametrize(
+    "as_given",
+    [
+        lambda a: a.astype(np.float32),  # the compiled copy and check
+        lambda a: a,  # float64: the same
+        lambda a: np.stack([a, a], axis=1)[:, 0],  # not C-contiguous: validated, then copied
+        lambda a: a.astype(np.float16),  # a dtype the compiled copy does not take
+        lambda a: a.tolist(),  # not an array
+    ],
+    ids=["float32", "float64", "strided", "float16", "list"],
+)
+def test_every_way_of_passing_an_action_steps_and_checks_alike(as_given):
+    """The compiled action copy (float32/64 C vectors) and the validated one (the rest) give the same steps."""
+    rng = np.random.default_rng(3)
+    actions = rng.uniform(-0.3, 0.3, (30, 4)).astype(np.float16).astype(np.float64)  # exact in every dtype
+    reference, env = VisoElasticBalanceEnv(**RANDOMISED), VisoElasticBalanceEnv(**RANDOMISED)
+    assert np.array_equal(reference.reset(seed=5)[0], env.reset(seed=5)[0])
+    for a in actions[:20]:
+        ref, mine = reference.step(a), env.step(as_given(a))
+        assert np.array_equal(ref[0], mine[0]) and ref[1:4] == mine[1:4]
+    partial = actions[20].copy()
+    partial[2] = np.inf
+    with pytest.raises(ValueError, match=r"action must be finite .* got \[.*, inf, "):
+        env.step(as_given(partial))
+    ref, mine = reference.step(actions[21]), env.step(as_given(actions[21]))  # the refused action left no trace
+    assert np.array_equal(ref[0], mine[0]) and ref[1:4] == mine[1:4]
+    _, reward, terminated, truncated, info = env.step(as_given(np.full(4, np.nan)))
+    assert terminated and not truncated and info["termination_reason"] == GIVE_UP_REASON
+
+
 @pytest.mark.parametrize("give_up", [False, True])
 def test_step_quiet_is_step_without_building_the_info(give_up):
     """step_quiet + last_step_info + last_reward_terms return step's results, types and bits."""

@@ -268,22 +268,31 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         """
         if self._ended:
             raise RuntimeError("call reset() before step() (and after an episode ended)")
-        action = as_action(action)
         core = self.core
-        if not np.isfinite(action).all():
-            if np.isnan(action).all():
+        if (
+            type(action) is np.ndarray and action.dtype in ek.ACTION_DTYPES and action.shape == (4,)
+            and action.flags.c_contiguous
+        ):  # fmt: skip
+            nonfinite = ek.load_action(action, core.actions)  # a policy's float array: one compiled copy and check
+        else:
+            checked = as_action(action)
+            core.actions[0] = checked
+            nonfinite = not np.isfinite(checked).all()
+        if nonfinite:
+            loaded = core.actions[0]
+            if np.isnan(loaded).all():
                 self._ended = True
                 self._last_step = "give-up"
                 return False
             raise ValueError(
-                f"action must be finite (4 numbers in [-1, 1]; all-NaN is the give-up signal), got {action.tolist()}"
+                f"action must be finite (4 numbers in [-1, 1]; all-NaN is the give-up signal), got {loaded.tolist()}"
             )
         core.rngs[0] = self.np_random  # the episode's noise comes from the env's generator
-        frame = core.work[0, ek.W_STEPS] // self.frame_skip
-        core.actions[0] = action
+        human = self.render_mode == "human"
+        frame = core.work[0, ek.W_STEPS] // self.frame_skip if human else 0.0
         core.run(core.all_robots)
         self._last_step = "step"
-        if self.render_mode == "human" and core.work[0, ek.W_STEPS] // self.frame_skip > frame:
+        if human and core.work[0, ek.W_STEPS] // self.frame_skip > frame:
             self.render()  # after an env step that crossed a frame boundary (every frame_skip ms at period 1)
         return True
 

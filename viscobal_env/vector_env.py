@@ -69,9 +69,6 @@ from viscobal_env.errors import ConfigError
 from viscobal_env.layout import OBS_HIGH, OBS_LOW
 from viscobal_env.randomization import check_options
 
-#: Action dtypes ``env_kernels.load_actions`` takes (others are converted by NumPy).
-_KERNEL_ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
-
 
 class EpisodeEnd(NamedTuple):
     """An episode that ended in the last step (``step_info="none"``, SAME_STEP mode): the single env's results."""
@@ -294,7 +291,7 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         """
         buf, pending = self.core.actions, self._needs_reset
         if (
-            type(actions) is np.ndarray and actions.dtype in _KERNEL_ACTION_DTYPES and actions.shape == buf.shape
+            type(actions) is np.ndarray and actions.dtype in ek.ACTION_DTYPES and actions.shape == buf.shape
             and actions.flags.c_contiguous
         ):  # fmt: skip
             return ek.load_actions(actions, buf, pending)  # a policy's float array
