@@ -31,12 +31,13 @@ from controllers.errors import ControllerFailure
 from controllers.registry import check_controller_name, make_controller
 from viscobal_env.config import CONTROL_PERIOD, STIFFNESS_PRESETS
 from viscobal_env.errors import ConfigError
+from viscobal_env.jit import kernel
 from viscobal_env.layout import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
 _INV_LIMITS = 1.0 / TORQUE_LIMITS
-_GIVE_UP = np.full(4, np.nan)  # the env's "cannot act" action
+_GIVE_UP = np.full(4, np.nan, dtype=np.float32)  # the env's "cannot act" action (handed out as copies)
 
 
 _S = OBSERVATION_STRUCTURE
@@ -50,16 +51,20 @@ _THETA = _S["base_pose"].start + 2
 _V = np.r_[np.arange(_S["base_vel"].start, _S["base_vel"].stop), np.arange(_S["joint_vel"].start, _S["joint_vel"].stop)]
 
 
-def clip_unit(x: np.ndarray) -> np.ndarray:
-    """``np.clip(x, -1.0, 1.0)``, the same values and dtype, in about half its time on 4 numbers.
+@kernel
+def unit_action(tau, inv_limits):
+    """A controller's torques [N m, N] as a float32 action: ``np.clip(tau * inv_limits, -1, 1)``, cast.
 
-    (1.5 against 2.7 us on a float64 4-vector, best of 5 x 200,000 calls, idle machine.)
-
-    A 1 kHz loop (the controllers as policies, the residual env) clips a few 4-vectors every
-    millisecond, where ``np.clip``'s dispatch costs more than the arithmetic. Clipping is exact,
-    so the two ufuncs give ``np.clip``'s bits (NaN, the give-up signal, stays NaN).
+    The same operations as NumPy's (product, clip keeping NaN, round to the nearest float32),
+    so the same bits, in one compiled call instead of three NumPy ones every millisecond.
     """
-    return np.minimum(np.maximum(x, -1.0), 1.0)
+    out = np.empty(tau.shape[0], dtype=np.float32)
+    for j in range(tau.shape[0]):
+        a = tau[j] * inv_limits[j]
+        if not np.isnan(a):
+            a = min(max(a, -1.0), 1.0)
+        out[j] = np.float32(a)
+    return out
 
 
 def measurement_from_observation(obs: np.ndarray, t: float) -> Measurement:
@@ -223,7 +228,7 @@ class ControllerPolicy:
             raise ValueError(f"observation must have shape ({OBS_SIZE},) (one env), got {obs.shape}")
         if len(self._controllers) != 1:
             self._serve(1)
-        return self._act(0, obs, bool(episode_start)).astype(np.float32)
+        return self._act(0, obs, bool(episode_start))
 
     def _serve(self, n: int) -> None:
         """Forget every sub-env and serve ``n`` new ones (each starts at its first observation)."""
@@ -238,9 +243,9 @@ class ControllerPolicy:
             if start or self._controllers[i] is None:
                 self._start(i, obs)
             elif self.failures[i] is not None:
-                return _GIVE_UP
+                return _GIVE_UP.copy()
             t = self._steps[i] * CONTROL_PERIOD
-            return clip_unit(self.torques(i, obs) * _INV_LIMITS)
+            return unit_action(self.torques(i, obs), _INV_LIMITS)
         except ControllerFailure as exc:
             self.failures[i] = f"{self.controller} failed at t = {t:.3f} s: {exc}"
-            return _GIVE_UP
+            return _GIVE_UP.copy()

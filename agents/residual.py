@@ -75,12 +75,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.controller_policy import ControllerPolicy, clip_unit
+from agents.controller_policy import ControllerPolicy
 from agents.fall_predictor import FallPredictor, frame
 from viscobal_env.actions import ActionMap
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
 from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.errors import ConfigError
+from viscobal_env.jit import kernel
 from viscobal_env.rewards import INFO_KEYS as REWARD_INFO_KEYS
 from viscobal_env.validation import integer, is_real, mapping, real_range
 
@@ -92,6 +93,28 @@ DEFAULT_BASE = {"controller": "tsid-adm", "gain_index": BASE_GAIN_SCHEDULE, "est
 BASE_ESTIMATORS = ("by-noise", "kinematic", "ekf")
 #: Env options the residual env sets itself (the base controller needs raw torques every 1 ms).
 OWNED_ENV_OPTIONS = ("action_mode", "action_scale", "target_range", "action_smoothing", "policy_period")
+
+
+@kernel
+def residual_torques(base, authority, residual):
+    """The torques the robot gets, in limit units: clip(base + authority clip(residual, -1, 1), -1, 1).
+
+    ``base`` is the base controller's (4,) action (float32), ``authority`` = gate x residual
+    scale, ``residual`` the smoothed (4,) residual action. The same operations in the same order
+    as ``np.clip(base + authority * np.clip(residual, -1, 1), -1, 1)`` (the base widened to float64
+    first, NaN kept by either clip), so the same bits, in one compiled call instead of several
+    NumPy ones each millisecond.
+    """
+    out = np.empty(4)
+    for j in range(4):
+        r = residual[j]
+        if not np.isnan(r):
+            r = min(max(r, -1.0), 1.0)
+        t = np.float64(base[j]) + authority * r
+        if not np.isnan(t):
+            t = min(max(t, -1.0), 1.0)
+        out[j] = t
+    return out
 
 
 def _check_gate(gate) -> tuple[float, float]:
@@ -262,7 +285,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             steps += 1
             # a failed base controller returns all-NaN, which the env takes as its give-up signal; a
             # closed gate gives the base's torques themselves (already in [-1, 1]; no arithmetic on them)
-            total = base if gate == 0.0 else clip_unit(base + (gate * self.residual_scale) * clip_unit(residual))
+            total = base if gate == 0.0 else residual_torques(base, gate * self.residual_scale, residual)
             obs, reward, terminated, truncated = env.step_quiet(total)
             self._obs = obs
             total_reward += reward

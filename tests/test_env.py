@@ -664,15 +664,33 @@ def test_the_residual_base_estimates_through_the_ekf_in_noisy_episodes_only():
         gym.make("VisoElasticBalanceResidual-v0", base_controller={"estimator": "oracle"})
 
 
-def test_clip_unit_is_np_clip_to_the_bit():
-    """The policies' 1 kHz clip: np.clip's values and dtype (float32 stays float32, NaN stays NaN)."""
-    from agents.controller_policy import clip_unit
+def test_the_compiled_unit_action_is_numpys_to_the_bit():
+    """The policies' 1 kHz torques-to-action: np.clip(tau / limits, -1, 1) as float32 (NaN stays NaN)."""
+    from agents.controller_policy import _INV_LIMITS, unit_action
 
     rng = np.random.default_rng(0)
-    edges = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 1.0, -1.0, np.nextafter(1.0, 2.0), -1e300, 5e-324])
-    for x in (rng.normal(scale=2.0, size=(500, 4)), rng.normal(scale=2.0, size=(500, 4)).astype(np.float32), edges):
-        expected, got = np.clip(x, -1.0, 1.0), clip_unit(x)
-        assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
+    edges = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 300.0, -1500.0, np.nextafter(300.0, 1e3), -1e300, 5e-324])
+    for tau in [*rng.normal(scale=600.0, size=(500, 4)), *(edges[i : i + 4] for i in range(7))]:
+        expected = np.clip(tau * _INV_LIMITS, -1.0, 1.0).astype(np.float32)
+        got = unit_action(tau, _INV_LIMITS)
+        assert got.dtype == np.float32 and got.tobytes() == expected.tobytes(), tau
+
+
+def test_the_compiled_residual_torques_are_numpys_to_the_bit():
+    """The residual env's 1 kHz combination: clip(base + authority clip(residual)) as NumPy computes it."""
+    from agents.residual import residual_torques
+
+    rng = np.random.default_rng(1)
+    edges = [np.nan, np.inf, -np.inf, -0.0, 0.0, 1.0, -1.0, np.nextafter(1.0, 2.0), -1e300, 5e-324]
+    cases = [(rng.normal(size=4).astype(np.float32), float(a), rng.normal(scale=3.0, size=4))
+             for a in rng.uniform(0.0, 0.05, 300)]  # fmt: skip
+    base_edges = np.array([e if abs(e) < 1e38 or np.isinf(e) else -3e38 for e in edges], dtype=np.float32)
+    cases += [(base_edges[i : i + 4], a, np.array(edges[j : j + 4]))
+              for i in range(7) for j in range(7) for a in (0.0, 0.01, 1.0, 1e300)]  # fmt: skip
+    for base, authority, residual in cases:
+        expected = np.clip(base + authority * np.clip(residual, -1.0, 1.0), -1.0, 1.0)
+        got = residual_torques(base, authority, residual)
+        assert got.dtype == expected.dtype == np.float64 and got.tobytes() == expected.tobytes(), (base, residual)
 
 
 def _assert_same_info(expected: dict, got: dict) -> None:
