@@ -625,7 +625,7 @@ def test_set_randomization_is_a_curriculum_that_draws_as_the_constructor_would()
     for changes, message in [
         (dict(stiffness_range=(0.2, 400.0)), "stiffness_range must be a (min, max) pair with 0.0001 <= min"),
         (dict(noise_probability=2), "noise_probability must be"),
-        (dict(stiffnes_range=(0.2, 0.4)), "set_randomization's arguments must be fields of Randomization"),
+        (dict(stiffnes_range=(0.2, 0.4)), "randomisation changes must be fields of Randomization"),
     ]:
         with pytest.raises(ValueError) as err:
             env.set_randomization(**changes)

@@ -353,9 +353,57 @@ def test_callback_key_builds_fresh_callbacks_and_names_bad_ones():
         ),
         ({"train.callbacks.ResidualWarmStart": {"actor_warmup_steps": float("inf")}}, "got inf"),
         ("train.callbacks.NoSuchCallback", "callback 'train.callbacks.NoSuchCallback' cannot be imported"),
+        (
+            {"train.callbacks.RandomizationSchedule": {"schedule": [[0, {}], [0, {}]]}},
+            "with increasing timesteps, got 0 after 0",
+        ),
     ):
         with pytest.raises(ConfigError, match=re.escape(message)):
             load_hyperparams(ALGORITHMS["residual-ppo"], overrides={"callback": callback})
+
+
+def test_randomization_schedule_changes_the_training_envs_at_its_step_counts():
+    """A curriculum: each entry applies to the episodes drawn once its step count is reached."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from agents.sb3_vec_env import SB3VecEnv
+    from train.callbacks import RandomizationSchedule
+
+    venv = SB3VecEnv(2, step_info="ends", monitor=True, episode_duration=0.02)  # 20-step episodes
+    venv.seed(0)
+    schedule = RandomizationSchedule(
+        [[0, {"stiffness_range": [0.5, 0.5]}], [256, {"stiffness_range": [0.2, 0.2], "noise_probability": 1.0}]]
+    )
+    started = []  # (total steps after the env step that reset the robot, its new episode's factors)
+
+    class Starts(BaseCallback):
+        def _on_step(self) -> bool:
+            for i in np.flatnonzero(self.locals["dones"]):
+                started.append((self.num_timesteps, venv.reset_infos[i]["factors"]))
+            return True
+
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model.learn(512, callback=[schedule, Starts()])
+    assert schedule.stage == 2 and venv.venv.randomization.stiffness_range == (0.2, 0.2)
+    assert len(started) >= 20 and {steps - venv.num_envs >= 256 for steps, _ in started} == {False, True}
+    for steps, factors in started:  # an entry applies after the step that reached its count
+        late = steps - venv.num_envs >= 256
+        assert factors["stiffness"] == pytest.approx(0.2 if late else 0.5, rel=1e-15) and factors["noise"] is late
+    # every entry is checked before the first step, against the training env's randomisation
+    bad = RandomizationSchedule([[0, {"noise_probability": 0.5}], [64, {"stiffness_range": [0.5, 500]}]])
+    fresh = PPO("MlpPolicy", SB3VecEnv(2, episode_duration=0.02), n_steps=64, batch_size=64, device="cpu")
+    with pytest.raises(ConfigError, match=r"schedule\[1\] \(at 64 steps\): stiffness_range must be"):
+        fresh.learn(128, callback=bad)
+    assert fresh.num_timesteps == 0 and fresh.env.get_attr("randomization")[0].noise_probability == 0.0
+    for given, message in [
+        ([], "schedule must be a list of [timesteps, {set_randomization arguments}] pairs"),
+        ([[0, {}], [0, {}]], "with increasing timesteps, got 0 after 0"),
+        ([[-5, {}]], "schedule[0] timesteps must be an integer >= 0 (environment steps), got -5"),
+        ([[10, "stiff"]], "schedule[0] must be [timesteps, {...}], got [10, 'stiff']"),
+    ]:
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            RandomizationSchedule(given)
 
 
 def test_sac_checkpoints_keep_the_newest_replay_buffer_and_resume(tmp_path):

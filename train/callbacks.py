@@ -32,6 +32,9 @@ exactly, and a critic-only phase in which the updates fit the value function whi
 stays frozen. A hyperparameter file names it under the zoo's ``callback`` key, so rl_zoo3 runs
 it too.
 
+``RandomizationSchedule`` is a curriculum over the training envs' domain randomisation
+(``set_randomization`` at given step counts), named under ``callback`` in the same way.
+
 ``RunCheckpointCallback`` is SB3's ``CheckpointCallback`` (model, ``VecNormalize`` statistics,
 replay buffer) due every ``save_freq`` total timesteps, so checkpoint names
 (``model_<N>_steps.zip``) continue across ``--resume``; only the newest replay buffer is kept.
@@ -274,8 +277,8 @@ class ResidualWarmStart(BaseCallback):
         super().__init__(verbose)
         if not isinstance(zero_action_head, bool):
             raise ConfigError(f"ResidualWarmStart zero_action_head must be true or false, got {zero_action_head!r}")
-        self.critic_only_steps = _step_count("critic_only_steps", critic_only_steps)
-        self.actor_warmup_steps = _step_count("actor_warmup_steps", actor_warmup_steps)
+        self.critic_only_steps = _step_count("ResidualWarmStart critic_only_steps", critic_only_steps)
+        self.actor_warmup_steps = _step_count("ResidualWarmStart actor_warmup_steps", actor_warmup_steps)
         self.zero_action_head = zero_action_head
         self._hooks: list = []
         self._before: list[torch.Tensor] = []
@@ -360,8 +363,69 @@ def _step_count(name: str, value: Any) -> int:
     """``value`` as an integer >= 0 of environment steps (YAML's 1e5 is a float: whole numbers pass)."""
     whole = isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < math.inf
     if not whole or value != int(value):
-        raise ConfigError(f"ResidualWarmStart {name} must be an integer >= 0 (environment steps), got {value!r}")
+        raise ConfigError(f"{name} must be an integer >= 0 (environment steps), got {value!r}")
     return int(value)
+
+
+class RandomizationSchedule(BaseCallback):
+    """A curriculum: change the training envs' domain randomisation at given total step counts.
+
+    ``schedule`` is a list of ``[timesteps, changes]`` pairs, timesteps strictly increasing and
+    >= 0, ``changes`` a dict of the env's ``set_randomization`` arguments (fields of
+    ``viscobal_env.randomization.Randomization``, e.g. ``{"stiffness_range": [0.1, 1.0]}``). Once
+    the total step count reaches an entry's timesteps, the training envs draw their next
+    episodes with its changes, on top of the earlier entries' (episodes under way keep their
+    factors; the first episodes of a run are drawn by SB3's reset before callbacks start, so
+    an entry at 0 applies from the next ones). Every entry is checked against the training env's
+    randomisation when training starts, before the first step (``ConfigError`` naming the
+    entry). A resumed run applies at its start every entry its step count has reached. The
+    evaluations (``CostEvalCallback``) keep the run's env kwargs: the learning curve is on the
+    distribution the run targets.
+
+    A hyperparameter file or ``--params`` names it under the zoo's ``callback`` key, e.g.
+    ``callback: [{train.callbacks.RandomizationSchedule: {schedule: [[0, {stiffness_range:
+    [0.3, 1.0]}], [200000, {stiffness_range: [0.01, 1.0]}]]}}]``. Logs ``train/curriculum_stage``
+    (the number of entries applied) at each rollout's end.
+    """
+
+    def __init__(self, schedule: list, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        expected = "a list of [timesteps, {set_randomization arguments}] pairs with increasing timesteps"
+        if not isinstance(schedule, (list, tuple)) or not schedule:
+            raise ConfigError(f"RandomizationSchedule schedule must be {expected}, got {schedule!r}")
+        entries = []
+        for k, entry in enumerate(schedule):
+            if not (isinstance(entry, (list, tuple)) and len(entry) == 2 and isinstance(entry[1], dict)):
+                raise ConfigError(f"RandomizationSchedule schedule[{k}] must be [timesteps, {{...}}], got {entry!r}")
+            steps = _step_count(f"RandomizationSchedule schedule[{k}] timesteps", entry[0])
+            if entries and steps <= entries[-1][0]:
+                raise ConfigError(
+                    f"RandomizationSchedule schedule must be {expected}, got {steps} after {entries[-1][0]}"
+                )
+            entries.append((steps, dict(entry[1])))
+        self.schedule = tuple(entries)
+        self.stage = 0  # entries applied
+
+    def _on_training_start(self) -> None:
+        randomization = self.training_env.get_attr("randomization", indices=[0])[0]
+        for k, (steps, changes) in enumerate(self.schedule):
+            try:
+                randomization = randomization.with_changes(**changes)
+            except ConfigError as exc:
+                raise ConfigError(f"RandomizationSchedule schedule[{k}] (at {steps} steps): {exc}") from None
+        self._apply_due()
+
+    def _apply_due(self) -> None:
+        while self.stage < len(self.schedule) and self.schedule[self.stage][0] <= self.num_timesteps:
+            self.training_env.env_method("set_randomization", **self.schedule[self.stage][1])
+            self.stage += 1
+
+    def _on_step(self) -> bool:
+        self._apply_due()
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.logger.record("train/curriculum_stage", self.stage)
 
 
 class RunCheckpointCallback(CheckpointCallback):

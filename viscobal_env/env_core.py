@@ -19,7 +19,6 @@ terminations and info are therefore the same bits whichever of them runs it.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -39,7 +38,6 @@ from viscobal_env.actions import (
     reset_action_state,
 )
 from viscobal_env.config import CONTROL_PERIOD, SimConfig
-from viscobal_env.errors import ConfigError
 from viscobal_env.falls import FallCriteria
 from viscobal_env.layout import OBS_HIGH, OBS_LOW, OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
@@ -108,11 +106,7 @@ class TaskAttributes:
         generator, in the same order as ever. A batched env's robots share one randomisation.
         From SB3: ``vec_env.env_method("set_randomization", stiffness_range=(0.1, 1.0))``.
         """
-        fields = [f.name for f in dataclasses.fields(Randomization)]
-        unknown = sorted(set(changes) - set(fields))
-        if unknown:
-            raise ConfigError(f"set_randomization's arguments must be fields of Randomization {fields}, got {unknown}")
-        self.core.randomization = dataclasses.replace(self.core.randomization, **changes)
+        self.core.randomization = self.core.randomization.with_changes(**changes)
         return self.core.randomization
 
     randomization = property(lambda self: self.core.randomization, doc="The ``Randomization``.")

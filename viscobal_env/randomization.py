@@ -159,6 +159,18 @@ class Randomization:
         for name, value in checked.items():
             object.__setattr__(self, name, value)
 
+    def with_changes(self, **changes: Any) -> Randomization:
+        """A copy with ``changes`` (fields of this class) applied, checked as at construction.
+
+        Raises:
+            ConfigError: a name that is not a field, or a value the constructor refuses.
+        """
+        fields = [f.name for f in dataclasses.fields(self)]
+        unknown = sorted(set(changes) - set(fields))
+        if unknown:
+            raise ConfigError(f"randomisation changes must be fields of Randomization {fields}, got {unknown}")
+        return dataclasses.replace(self, **changes)
+
     def draw(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> EpisodeFactors:
         """One episode's factors: drawn, then fixed by the scenario and by ``options``.
 
