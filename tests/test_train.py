@@ -431,6 +431,10 @@ def test_sac_checkpoints_keep_the_newest_replay_buffer_and_resume(tmp_path):
         (["--params", "no_such_param=1"], "is not an argument of PPO"),
         (["--params", 'learning_rate="fast"'], "learning_rate must be a number or 'lin_<number>'"),
         (["--seeds", "1", "1"], "--seeds lists a seed twice"),
+        (
+            ["--params", 'callback=[{"train.callbacks.RandomizationSchedule": {"schedule": [[0, {"coulomb": 1}]]}}]'],
+            "RandomizationSchedule schedule[0] (at 0 steps): coulomb must be one of",
+        ),
     ],
 )
 def test_bad_options_fail_before_training(tmp_path, capsys, argv, message):

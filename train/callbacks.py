@@ -406,13 +406,19 @@ class RandomizationSchedule(BaseCallback):
         self.schedule = tuple(entries)
         self.stage = 0  # entries applied
 
-    def _on_training_start(self) -> None:
-        randomization = self.training_env.get_attr("randomization", indices=[0])[0]
+    def check_env(self, env) -> None:
+        """Check every entry against ``env``'s randomisation (``viscobal train`` calls it before any run)."""
+        self._check(env.get_wrapper_attr("randomization"))
+
+    def _check(self, randomization) -> None:
         for k, (steps, changes) in enumerate(self.schedule):
             try:
                 randomization = randomization.with_changes(**changes)
             except ConfigError as exc:
                 raise ConfigError(f"RandomizationSchedule schedule[{k}] (at {steps} steps): {exc}") from None
+
+    def _on_training_start(self) -> None:
+        self._check(self.training_env.get_attr("randomization", indices=[0])[0])
         self._apply_due()
 
     def _apply_due(self) -> None:

@@ -368,8 +368,11 @@ def _deployment_settings(env_id: str, eval_episodes: int, alpha: float | None, v
     return tracker_settings(eval_episodes, validation_episodes, DEFAULT_ALPHA if alpha is None else alpha)
 
 
-def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any], flag: str = "--env-kwargs") -> None:
+def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any], flag: str = "--env-kwargs", callbacks=()) -> None:
     """Build (and close) the env once, so that bad env kwargs fail before training.
+
+    Each of ``callbacks`` (the hyperparameter entry's) with a ``check_env(env)`` method checks
+    itself against that env too (``callbacks.RandomizationSchedule``: its changes).
 
     Raises:
         ConfigError: prefixed by ``flag`` (the option the kwargs came from), naming the argument.
@@ -378,7 +381,12 @@ def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any], flag: str = "--env
         env = make_env(env_id, **env_kwargs)
     except ConfigError as exc:
         raise ConfigError(f"{flag}: {exc}") from None
-    env.close()
+    try:
+        for callback in callbacks:
+            if hasattr(callback, "check_env"):
+                callback.check_env(env)
+    finally:
+        env.close()
 
 
 def make_env(env_id: str, **env_kwargs):

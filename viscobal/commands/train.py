@@ -203,8 +203,9 @@ def _plans(args: argparse.Namespace) -> list:
     checked = []
     for p in plans:
         for flag, kwargs in (("--env-kwargs", p.env_kwargs), ("--eval-env-kwargs", p.eval_env_kwargs)):
-            if (p.env_id, kwargs) not in checked:
-                check_env_kwargs(p.env_id, kwargs, flag)
+            if (p.env_id, kwargs) not in checked:  # the training kwargs come first, with the callbacks to check
+                callbacks = p.hyperparams.make_callbacks() if flag == "--env-kwargs" else ()
+                check_env_kwargs(p.env_id, kwargs, flag, callbacks)
                 checked.append((p.env_id, kwargs))
     return plans
 
