@@ -218,10 +218,11 @@ class ControllerPolicy:
         """``predict`` for a single env: ``predict(observation, episode_start=[episode_start])[0]``.
 
         The same float32 (4,) action, without ``predict``'s batch handling, for a loop that
-        asks for one action every millisecond (the residual env): 19 against 24 us a call
-        (TSID-Adm on a repeated observation, idle machine). ``observation`` must be one observation, shape (23,). Like a
-        change of batch size in ``predict``, calling it on a policy that served a batch of
-        several envs forgets them: every sub-env starts again at its next observation.
+        asks for one action every millisecond (the residual env): 19 against 24 us a call when
+        it was added (TSID-Adm on a repeated observation, idle machine). ``observation`` must be
+        one observation, shape (23,). Like a change of batch size in ``predict``, calling it on a
+        policy that served a batch of several envs forgets them: every sub-env starts again at
+        its next observation.
         """
         obs = np.asarray(observation, dtype=np.float64)
         if obs.shape != (OBS_SIZE,):

@@ -57,9 +57,10 @@ Riccati equations they took 21-23 ms alone and 0.2-0.35 s with three trainings o
 
 Each millisecond the wrapper gets the base's action from ``ControllerPolicy.act`` and steps the
 bare env with ``step_quiet``; the env's info is built once per period, for its last millisecond
-(the info of the step; the reward terms are summed from ``last_reward_terms``). Same bits as
-through ``predict`` and ``step``, and a 10 ms step takes 530-560 instead of 690-740 us
-(``viscobal bench env``'s ``residual_env_step``, idle machine).
+(the info of the step; the reward terms are summed from ``last_reward_terms``); the base's
+action and the residual are combined by one compiled call (``residual_torques``). Same bits as
+through ``predict`` and ``step``; what each of these cost and saved is in docs/performance.md
+(``viscobal bench env``'s ``residual_env_step``).
 
 ``info["base_controller"]`` at reset records the base configuration (JSON-serialisable) and each
 step's ``info["base_action"]`` the base action of its last millisecond. If the base controller
