@@ -51,6 +51,14 @@ _THETA = _S["base_pose"].start + 2
 _V = np.r_[np.arange(_S["base_vel"].start, _S["base_vel"].stop), np.arange(_S["joint_vel"].start, _S["joint_vel"].stop)]
 
 
+@kernel(inline="always")
+def clip_unit(x):
+    """One number clipped to [-1, 1], NaN kept: ``np.clip(x, -1, 1)``'s value (for the compiled 1 kHz loops)."""
+    if np.isnan(x):
+        return x
+    return min(max(x, -1.0), 1.0)
+
+
 @kernel
 def unit_action(tau, inv_limits):
     """A controller's torques [N m, N] as a float32 action: ``np.clip(tau * inv_limits, -1, 1)``, cast.
@@ -60,10 +68,7 @@ def unit_action(tau, inv_limits):
     """
     out = np.empty(tau.shape[0], dtype=np.float32)
     for j in range(tau.shape[0]):
-        a = tau[j] * inv_limits[j]
-        if not np.isnan(a):
-            a = min(max(a, -1.0), 1.0)
-        out[j] = np.float32(a)
+        out[j] = np.float32(clip_unit(tau[j] * inv_limits[j]))
     return out
 
 

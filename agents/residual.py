@@ -76,7 +76,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.controller_policy import ControllerPolicy
+from agents.controller_policy import ControllerPolicy, clip_unit
 from agents.fall_predictor import FallPredictor, frame
 from viscobal_env.actions import ActionMap
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
@@ -108,13 +108,7 @@ def residual_torques(base, authority, residual):
     """
     out = np.empty(4)
     for j in range(4):
-        r = residual[j]
-        if not np.isnan(r):
-            r = min(max(r, -1.0), 1.0)
-        t = np.float64(base[j]) + authority * r
-        if not np.isnan(t):
-            t = min(max(t, -1.0), 1.0)
-        out[j] = t
+        out[j] = clip_unit(np.float64(base[j]) + authority * clip_unit(residual[j]))
     return out
 
 

@@ -269,16 +269,7 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         if self._ended:
             raise RuntimeError("call reset() before step() (and after an episode ended)")
         core = self.core
-        if (
-            type(action) is np.ndarray and action.dtype in ek.ACTION_DTYPES and action.shape == (4,)
-            and action.flags.c_contiguous
-        ):  # fmt: skip
-            nonfinite = ek.load_action(action, core.actions)  # a policy's float array: one compiled copy and check
-        else:
-            checked = as_action(action)
-            core.actions[0] = checked
-            nonfinite = not np.isfinite(checked).all()
-        if nonfinite:
+        if core.load_actions(action, "action", (4,), core.no_robots):  # not finite: give-up or refused
             loaded = core.actions[0]
             if np.isnan(loaded).all():
                 self._ended = True

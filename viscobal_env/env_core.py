@@ -277,6 +277,28 @@ class RobotBatch:
         noisy = [j for j in self._noisy_rows if j != i]
         self._noisy_rows = sorted([*noisy, i]) if f.noise else noisy
 
+    def load_actions(self, actions, name: str, shape: tuple[int, ...], pending: np.ndarray) -> int:
+        """Copy the next ``actions`` into ``self.actions``, checked; returns ``env_kernels.load_actions``' flags.
+
+        ``actions`` must have ``shape``: that of ``self.actions``, (N, 4), or (4,) for the single
+        env's one robot; ``name`` names it in errors. A float32/float64 C array is copied and
+        checked in one compiled call; anything else is validated (``validation.real_array``: any
+        real dtype, converted exactly) and checked with NumPy. The flags say whether some entry
+        is not finite and whether some ``pending[i]`` is set (a robot without an episode).
+
+        Raises:
+            TypeError, ValueError: non-real entries, or not ``shape``.
+        """
+        buf = self.actions
+        if (
+            type(actions) is np.ndarray and actions.dtype in ek.ACTION_DTYPES and actions.shape == shape
+            and actions.flags.c_contiguous
+        ):  # fmt: skip
+            return ek.load_actions(actions.reshape(buf.shape), buf, pending)
+        buf[:] = validation.real_array(name, actions, shape, "joint torques in [-1, 1]").reshape(buf.shape)
+        finite = bool(np.isfinite(buf).all())
+        return (0 if finite else ek.ACTIONS_NONFINITE) | (ek.ACTIONS_PENDING if pending.any() else 0)
+
     def run(self, mask: np.ndarray) -> None:
         """Step every robot of the bool ``mask`` with its (finite) ``actions[i]``: one compiled call."""
         work = self.work

@@ -378,13 +378,13 @@ def env_batch_step(p, sp, x, terms, actions, mask, work, obs, out, obs32, limits
 
 #: ``load_actions``'s flags: some action entry is NaN or infinite; some robot has no episode.
 ACTIONS_NONFINITE, ACTIONS_PENDING = 1, 2
-#: The action dtypes ``load_actions`` and ``load_action`` take, in C order (others go through NumPy).
+#: The action dtypes ``load_actions`` takes, in C order (others go through NumPy).
 ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 @kernel
 def load_actions(src, dst, pending):
-    """Copy the vector env's (N, 4) actions ``src`` (float32 or float64) into its float64 buffer ``dst``.
+    """Copy the (N, 4) actions ``src`` (float32 or float64) into the envs' float64 buffer ``dst``.
 
     Returns what the step must look into before stepping: 0 if every entry is finite and no
     ``pending[i]`` is set (the common case), else the sum of ``ACTIONS_NONFINITE`` (some entry is
@@ -400,21 +400,6 @@ def load_actions(src, dst, pending):
                 flags |= ACTIONS_NONFINITE
         if pending[i]:
             flags |= ACTIONS_PENDING
-    return flags
-
-
-@kernel
-def load_action(src, dst):
-    """``load_actions`` for one robot: copy the (4,) action ``src`` into row 0 of ``dst``.
-
-    Returns ``ACTIONS_NONFINITE`` if some entry is NaN or infinite, else 0.
-    """
-    flags = 0
-    for j in range(src.shape[0]):
-        value = np.float64(src[j])
-        dst[0, j] = value
-        if not np.isfinite(value):
-            flags = ACTIONS_NONFINITE
     return flags
 
 

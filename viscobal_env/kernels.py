@@ -173,7 +173,7 @@ def _add_body(terms, sc, o, m, inertia, g, hip_v, shank):
     shank, ``hip_v + 1`` (its knee); only those products are formed. ``inline="always"``: the
     call sites pass constants, so the compiler unrolls the loops over known columns, with the
     same operations in the same order as the loop over a column table this replaced, so the same
-    bits (README, "bench train" section: the control step before and after).
+    bits (docs/performance.md: the control step before and after).
     """
     gy = sc[o + 16]
     gz = sc[o + 17] + g
@@ -344,7 +344,7 @@ def cholesky_solve(A, b, chol, x):
     A non-positive pivot yields NaN, which the caller's finiteness check turns into divergence.
     ``inline="always"``: compiled into the sub-step that calls it (``control_step``), where the
     call's overhead was measurable; inlining the sub-step's other helpers too gained little and
-    doubled the cold compile time (README, "bench train" section).
+    doubled the cold compile time (docs/performance.md).
     """
     n = 7
     for j in range(n):

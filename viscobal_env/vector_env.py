@@ -283,31 +283,12 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         self._decisions[i] = 0
 
     # ---- step -------------------------------------------------------------------------------------
-    def _load_actions(self, actions) -> int:
-        """Copy ``actions`` into the core's (N, 4) float64 buffer (checked like the single env's).
-
-        Returns ``env_kernels.load_actions``'s flags: 0 unless some entry is not finite or some
-        robot has no episode, the cases ``step`` looks into.
-        """
-        buf, pending = self.core.actions, self._needs_reset
-        if (
-            type(actions) is np.ndarray and actions.dtype in ek.ACTION_DTYPES and actions.shape == buf.shape
-            and actions.flags.c_contiguous
-        ):  # fmt: skip
-            return ek.load_actions(actions, buf, pending)  # a policy's float array
-        if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == buf.shape:
-            np.copyto(buf, actions)  # other float dtypes and layouts (float16 converts exactly)
-        else:
-            np.copyto(buf, validation.real_array("actions", actions, buf.shape, "joint torques in [-1, 1]"))
-        finite = bool(np.isfinite(buf).all())
-        return (0 if finite else ek.ACTIONS_NONFINITE) | (ek.ACTIONS_PENDING if pending.any() else 0)
-
     def step(self, actions):
         """One env step of every robot (module docstring: autoreset, give-up, info)."""
         if not self._started:
             raise RuntimeError("call reset() before step()")
         core = self.core
-        flags = self._load_actions(actions)
+        flags = core.load_actions(actions, "actions", core.actions.shape, self._needs_reset)
         acts = core.actions
         resetting = self._none
         live = core.all_robots
