@@ -82,6 +82,9 @@ def test_the_train_suite_times_its_lines_in_turns_and_reports_the_hopper_ratio(m
     assert [json.loads(line) for line in stream.getvalue().splitlines()] == rows
     assert rows[1]["median_us"] == 20.0 and rows[1]["runs"] == 3
     assert rows[2]["x_ours"] == 3.1 and rows[2]["x_free_env"] == 6.2 and "x_ours" not in rows[1]
+    from train.run import auto_env_threads
+
+    assert rows[1]["env_threads"] == auto_env_threads(bench_train.N_ENVS) and "env_threads" not in rows[2]
     assert sorted(closed) == ["floor", "hopper", "ours"]
 
 

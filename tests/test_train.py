@@ -120,12 +120,15 @@ def test_resume_continues_the_timestep_count(ppo_run, tmp_path, capsys):
     assert card["settings"]["eval_freq"] == card["eval"]["freq"] == 1024 and card["eval"]["episodes"] == 2
     assert all(len(row["episodes"]) == 2 for row in _eval_rows(run_dir))
     assert (card["settings"]["checkpoint_freq"], card["vec_env"], card["torch_threads"]) == (500_000, "batched", 1)
-    assert "--checkpoint-freq 500000 --vec-env batched --torch-threads 1" in card["command"]
-    from train.run import RunConfig, plan
+    from train.run import RunConfig, auto_env_threads, plan
 
+    threads = auto_env_threads(2)  # the CPUs this process may use, at most n_envs = 2
+    assert card["env_threads"] == threads
+    assert f"--checkpoint-freq 500000 --vec-env batched --torch-threads 1 --env-threads {threads}" in card["command"]
     changed = plan(RunConfig("ppo", 0, out, timesteps=4096, checkpoint_freq=1024, vec_env="dummy", torch_threads=2,
                              resume=True))  # fmt: skip
     assert (changed.checkpoint_freq, changed.vec_env, changed.torch_threads) == (1024, "dummy", 2)  # how, not what
+    assert changed.env_threads == 1  # the card's threads are the batched env's
     assert card["total_timesteps"] == 3072 and card["env_kwargs"] == {"max_episode_steps": EPISODE_STEPS}
     assert [(s["start_timesteps"], s["end_timesteps"]) for s in card["segments"]] == [(0, 2048), (2048, 3072)]
     assert card["segments"][1]["from_checkpoint"] == "model_2048_steps.zip"
@@ -431,6 +434,8 @@ def test_sac_checkpoints_keep_the_newest_replay_buffer_and_resume(tmp_path):
         (["--params", "no_such_param=1"], "is not an argument of PPO"),
         (["--params", 'learning_rate="fast"'], "learning_rate must be a number or 'lin_<number>'"),
         (["--seeds", "1", "1"], "--seeds lists a seed twice"),
+        (["--env-threads", "3"], "env_threads must be in [1, "),  # at most --n-envs 2
+        (["--vec-env", "dummy", "--env-threads", "2"], "env_threads must be 1 with vec_env 'dummy'"),
         (
             ["--params", 'callback=[{"train.callbacks.RandomizationSchedule": {"schedule": [[0, {"coulomb": 1}]]}}]'],
             "RandomizationSchedule schedule[0] (at 0 steps): coulomb must be one of",

@@ -524,3 +524,93 @@ def test_sb3_adapter_learns_and_normalises():
     model.learn(256)
     assert model.num_timesteps >= 256 and norm.obs_rms.count > 256
     norm.close()
+
+
+def _threaded_run(threads: int, seeds: list[int], actions: np.ndarray, set_threads: int | None = None) -> list:
+    """Every (obs, rewards, terminated, truncated, infos) of a SAME_STEP batch of ``threads`` threads, reset first."""
+    venv = VisoElasticBalanceVectorEnv(
+        len(seeds), threads=threads, autoreset_mode=AutoresetMode.SAME_STEP, policy_period=3, **RANDOMISED
+    )
+    if set_threads is not None:  # more threads than numba's pool may have: the kernel's interleaving still holds
+        venv.core.threads = set_threads
+    records = [venv.reset(seed=seeds)]
+    records += [venv.step(acts) for acts in actions]
+    return records
+
+
+def _assert_identical(a, b, where=()) -> None:
+    """The same structure, types and bits (NaN equal to NaN)."""
+    assert type(a) is type(b), (where, type(a), type(b))
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), (where, a.keys() ^ b.keys())
+        for key in a:
+            _assert_identical(a[key], b[key], (*where, key))
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_identical(x, y, (*where, i))
+    elif isinstance(a, np.ndarray) and a.dtype == object:
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_identical(x, y, (*where, i))
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=True), where
+    else:
+        assert a == b or (a != a and b != b), (where, a, b)
+
+
+def test_threads_step_the_robots_to_the_same_bits_as_one_thread():
+    """Robots spread over threads (noise, pushes, falls, time-outs, give-ups, autoresets) match one thread exactly."""
+    from viscobal_env import thread_pool
+
+    seeds = [31, 32, 33, 34, 35]
+    actions = _actions(240, len(seeds), seed=9, give_up=[(9, 2), (50, 4)])
+    one = _threaded_run(1, seeds, actions)
+    ended = sum(int((r[2] | r[3]).sum()) for r in one[1:])
+    assert ended >= 8, ended  # the window covers episode ends and resets
+    _assert_identical(_threaded_run(1, seeds, actions, set_threads=3), one)  # robots {0, 3}, {1, 4}, {2}
+    if thread_pool.pool_size() >= 2:
+        _assert_identical(_threaded_run(2, seeds, actions), one)
+
+
+def test_threads_are_checked_against_the_batch_and_numbas_pool():
+    from viscobal_env import thread_pool
+    from viscobal_env.errors import ConfigError
+
+    pool = thread_pool.pool_size()
+    for bad in (0, 4, True, 1.0):
+        message = rf"threads .*at most num_envs = 3 and numba's pool of {pool}.* got {bad!r}"
+        with pytest.raises(ConfigError, match=message):
+            VisoElasticBalanceVectorEnv(3, threads=bad)
+    with pytest.raises(TypeError, match="threads"):
+        gym.make(ENV_ID, threads=2)  # a single env has one robot
+
+
+def _child_steps_threaded(seeds, actions, queue) -> None:
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        records = _threaded_run(2, seeds, actions)
+    queue.put((records[-1][0].tobytes(), [str(w.message) for w in caught if w.category is RuntimeWarning]))
+
+
+def test_a_process_forked_after_the_pool_ran_steps_on_one_thread_instead_of_being_terminated():
+    """GNU OpenMP's pool does not survive fork(): numba would terminate the child; the env falls back instead."""
+    import multiprocessing
+
+    from viscobal_env import thread_pool
+
+    if thread_pool.pool_size() < 2:
+        pytest.skip("numba's pool has one thread on this machine: no threaded step to fork from")
+    seeds = [41, 42]
+    actions = _actions(30, 2, seed=3)
+    parent = _threaded_run(2, seeds, actions)  # this process now uses the pool
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_child_steps_threaded, args=(seeds, actions, queue))
+    child.start()
+    obs_bytes, warned = queue.get(timeout=120)
+    child.join(timeout=60)
+    assert child.exitcode == 0
+    assert obs_bytes == parent[-1][0].tobytes()
+    assert len(warned) == 1 and "forked from process" in warned[0] and "one thread" in warned[0]

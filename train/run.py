@@ -39,7 +39,9 @@ compiled call steps every robot, robot i the single env reset with seed base + i
 ``DummyVecEnv``. Measured on this project's 2-core machines with the shipped PPO settings
 (n_envs 8), rollout collection per env step: ~60 us batched (``viscobal bench train``), ~110 us
 DummyVecEnv, ~420 us SubprocVecEnv (whose pipe round trip per step costs more than the env
-step it would parallelise); "batched", "dummy" and "subproc" force one.
+step it would parallelise); "batched", "dummy" and "subproc" force one. The batched env steps
+its robots on ``env_threads`` threads (``--env-threads``; by default ``auto_env_threads``: the
+CPUs the process may use divided by the runs at once), with the same results on any number.
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ RESUME_SETTINGS = (
 )  # fmt: skip
 #: The settings a resumed run takes from its card when left out, and may change: how it runs
 #: (checkpoints, vectorisation, threads), not what it computes.
-RESUME_DEFAULTS = ("checkpoint_freq", "vec_env", "torch_threads")
+RESUME_DEFAULTS = ("checkpoint_freq", "vec_env", "torch_threads", "env_threads")
 
 
 def configure_torch(threads: int) -> None:
@@ -105,6 +107,26 @@ def configure_torch(threads: int) -> None:
 
     torch.set_num_threads(threads)
     torch.distributions.Distribution.set_default_validate_args(False)
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, which follows ``taskset`` and Slurm)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity mask on this platform (macOS, Windows)
+        return os.cpu_count() or 1
+
+
+def auto_env_threads(n_envs: int, concurrent_runs: int = 1) -> int:
+    """The batched env's threads by default: the CPUs each of ``concurrent_runs`` runs may use, at most ``n_envs``.
+
+    Bounded by numba's pool (``viscobal_env.thread_pool.pool_size``). The env's threads work only
+    while it steps, and torch (one thread by default) works only between steps, so a run uses
+    its share of the CPUs for both.
+    """
+    from viscobal_env import thread_pool
+
+    return max(1, min(n_envs, thread_pool.pool_size(), usable_cpus() // max(1, concurrent_runs)))
 
 
 def env_seed_base(seed: int, segment: int) -> int:
@@ -137,6 +159,10 @@ class RunConfig:
             ``DEFAULT_CHECKPOINT_FREQ``.
         vec_env: "auto", "batched", "dummy" or "subproc" (module docstring); None: "auto".
         torch_threads: ``torch.set_num_threads`` of the run; None: 1.
+        env_threads: the batched env's ``threads`` (robots stepped at once; the same results
+            with any number); None: ``auto_env_threads`` for ``concurrent_runs`` runs at once.
+            Other vectorisations step on one thread.
+        concurrent_runs: how many runs share the machine (``--jobs``), for the default env_threads.
         progress_bar: SB3's progress bar (tqdm + rich).
         resume: continue from the newest checkpoint of the run directory.
     """
@@ -157,6 +183,8 @@ class RunConfig:
     checkpoint_freq: int | None = None
     vec_env: str | None = None
     torch_threads: int | None = None
+    env_threads: int | None = None
+    concurrent_runs: int = 1
     progress_bar: bool = False
     resume: bool = False
 
@@ -184,6 +212,7 @@ class Plan:
     checkpoint_freq: int
     vec_env: str
     torch_threads: int
+    env_threads: int
     deployment: dict[str, Any] | None = None  # the validated deployment's settings (tracker_settings), if it applies
     card: dict[str, Any] | None = None  # the card of the run being resumed
     checkpoint: Path | None = None  # its newest checkpoint
@@ -245,7 +274,10 @@ def plan(config: RunConfig) -> Plan:
         "deploy_alpha": config.deploy_alpha,
         "deploy_validation_episodes": config.deploy_validation_episodes,
     }
-    runs = {"checkpoint_freq": config.checkpoint_freq, "vec_env": config.vec_env, "torch_threads": config.torch_threads}
+    runs = {
+        "checkpoint_freq": config.checkpoint_freq, "vec_env": config.vec_env, "torch_threads": config.torch_threads,
+        "env_threads": config.env_threads,
+    }  # fmt: skip
     card, checkpoint, segment = _apply_card(config, given, runs)
     hyperparams_file = None if given["hyperparams_file"] is None else Path(given["hyperparams_file"])
     params = dict(given["params"] or {})
@@ -268,7 +300,7 @@ def plan(config: RunConfig) -> Plan:
     vec_env = "auto" if runs["vec_env"] is None else runs["vec_env"]
     if vec_env not in VEC_ENVS:
         raise ConfigError(f"vec_env must be one of {list(VEC_ENVS)}, got {vec_env!r}")
-    return Plan(
+    planned = Plan(
         config=config,
         algorithm=algorithm,
         hyperparams=hp,
@@ -285,6 +317,7 @@ def plan(config: RunConfig) -> Plan:
         ),
         vec_env=vec_env,
         torch_threads=_at_least("torch_threads", runs["torch_threads"], 1, 1),
+        env_threads=1,
         deployment=_deployment_settings(
             algorithm.env_id, eval_episodes, given["deploy_alpha"], given["deploy_validation_episodes"]
         ),
@@ -292,6 +325,36 @@ def plan(config: RunConfig) -> Plan:
         checkpoint=checkpoint,
         segment=segment,
     )
+    planned.env_threads = _env_threads(planned, runs["env_threads"])
+    return planned
+
+
+def _env_threads(plan: Plan, resolved: int | None) -> int:
+    """The run's env threads: the one given (checked), else the card's (if still valid), else ``auto_env_threads``.
+
+    ``resolved`` is the given value or, when resuming without one, the card's. Only the batched
+    env uses threads: another vectorisation runs on 1, and refuses a given value above 1.
+    """
+    from viscobal_env import thread_pool
+
+    given = plan.config.env_threads
+    kind = vec_env_kind(plan)
+    if kind != "batched":
+        if given is not None and given != 1:
+            raise ConfigError(
+                f"env_threads must be 1 with vec_env {kind!r} (only the batched env steps its robots on several "
+                f"threads), got {given}"
+            )
+        return 1
+    high = min(plan.n_envs, thread_pool.pool_size())
+    if given is not None and not 1 <= given <= high:
+        raise ConfigError(
+            f"env_threads must be in [1, {high}] (at most n_envs = {plan.n_envs} and numba's pool of "
+            f"{thread_pool.pool_size()} threads, NUMBA_NUM_THREADS), got {given}"
+        )
+    if resolved is not None and 1 <= resolved <= high:  # given, or the card's if this machine can run it
+        return resolved
+    return auto_env_threads(plan.n_envs, plan.config.concurrent_runs)
 
 
 def _apply_card(config: RunConfig, given: dict[str, Any], runs: dict[str, Any]) -> tuple:
@@ -338,8 +401,8 @@ def _recorded_setting(card: dict[str, Any], key: str) -> Any:
         return settings.get(key)
     if key in ("eval_freq", "eval_episodes"):
         return card["eval"]["freq" if key == "eval_freq" else "episodes"]
-    if key in ("vec_env", "torch_threads"):  # the card's top level: the vectorisation used, the threads
-        return card[key]
+    if key in ("vec_env", "torch_threads", "env_threads"):  # the card's top level: vectorisation, threads
+        return card.get(key)  # (env_threads: None in cards written before it was recorded, the default then)
     if key == "checkpoint_freq":  # not recorded before: the run's command line has it
         argv = card["argv"]
         return int(argv[argv.index("--checkpoint-freq") + 1]) if "--checkpoint-freq" in argv else None
@@ -436,7 +499,8 @@ def _vec_env(plan: Plan, monitor_dir: Path):
         try:
             venv = SB3VecEnv(
                 plan.n_envs, max_episode_steps=limit, step_info="ends", monitor=True,
-                monitor_filename=str(monitor_dir / "monitor.csv"), monitor_info_keywords=info_keywords, **env_kwargs,
+                monitor_filename=str(monitor_dir / "monitor.csv"), monitor_info_keywords=info_keywords,
+                threads=plan.env_threads, **env_kwargs,
             )  # fmt: skip
         except TypeError as exc:
             raise ConfigError(f"--env-kwargs: {plan.env_id} does not take these arguments: {exc}") from None
@@ -548,6 +612,7 @@ def write_card(plan: Plan, *, status: str, timesteps_done: int, segments: list[d
         "deployment": plan.deployment,
         "vec_env": vec_env_kind(plan),
         "torch_threads": plan.torch_threads,
+        "env_threads": plan.env_threads,
         "tensorboard": tensorboard_available(),
         "versions": versions(),
         "command": shlex.join(plan.command),

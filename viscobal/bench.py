@@ -15,7 +15,11 @@ from collections.abc import Callable
 import numpy as np
 
 from viscobal.bench_train import TRAIN_SUITE
-from viscobal.bench_vector import bench_sync_vector_env_step_n32, bench_vector_env_step_n32
+from viscobal.bench_vector import (
+    bench_sync_vector_env_step_n32,
+    bench_vector_env_step_n32,
+    bench_vector_env_step_n32_threaded,
+)
 from viscobal_env.config import SimConfig
 from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel, ModelTerms
@@ -396,6 +400,7 @@ SUITES: dict[str, dict[str, Callable[[int], list[float] | tuple | dict]]] = {
         "residual_env_reset": bench_residual_env_reset,
         "env_render_rgb_array": bench_env_render_rgb_array,
         "vector_env_step_n32": bench_vector_env_step_n32,
+        "vector_env_step_n32_threaded": bench_vector_env_step_n32_threaded,
         "sync_vector_env_step_n32": bench_sync_vector_env_step_n32,
         "hopper_v5_step": bench_hopper_v5_step,
     },

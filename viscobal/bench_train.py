@@ -5,8 +5,10 @@ ppo.yml``: VecNormalize, 256 steps per env per rollout, 10 epochs of 256-sample 
 256x256 MLPs; torch as ``viscobal train`` sets it: one thread, no distribution argument
 checks) with n_envs = 8 on the env's default settings (one 1 ms control step per env step), so
 the Hopper-v5 lines differ from ours only by the env and its vectorisation: ours run on the
-batched env as ``viscobal train`` does (``SB3VecEnv`` with ``step_info="ends"``, recording
-SB3's Monitor statistics itself), Hopper on SB3's ``DummyVecEnv`` of ``Monitor``-ed envs.
+batched env as ``viscobal train`` does for one run (``SB3VecEnv`` with ``step_info="ends"``,
+recording SB3's Monitor statistics itself, its robots stepped on ``train.run.auto_env_threads``
+threads: one per CPU the process may use, the line's ``env_threads`` field), Hopper on SB3's
+``DummyVecEnv`` of ``Monitor``-ed envs (one thread: MuJoCo steps one env at a time there).
 ``*_rollout_step_n8`` times ``model.collect_rollouts`` over one rollout (8 x 256 env steps,
 policy forward included, no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one
 rollout (collection plus the PPO update). Each run is one rollout, divided by its env steps; every model is warmed up by
@@ -35,10 +37,11 @@ N_ENVS = 8
 
 
 def _viscobal_vec_env():
-    """8 robots of ``VisoElasticBalance-v0`` on the batched env, seeded 0..7, monitored, as ``viscobal train``."""
+    """8 robots of ``VisoElasticBalance-v0`` on the batched env, seeded 0..7, as ``viscobal train`` runs them."""
     from agents.sb3_vec_env import SB3VecEnv
+    from train.run import auto_env_threads
 
-    venv = SB3VecEnv(N_ENVS, step_info="ends", monitor=True)
+    venv = SB3VecEnv(N_ENVS, step_info="ends", monitor=True, threads=auto_env_threads(N_ENVS))
     venv.seed(0)
     return venv
 
@@ -165,14 +168,23 @@ def bench_ppo_rollouts(runs: int) -> dict:
     }
     times = _interleaved(makers, _rollout_time, max(3, runs // 6))
     hopper = "hopper_ppo_rollout_step_n8"
-    return _with_ratios(times, hopper, {"x_ours": "ppo_rollout_step_n8", "x_free_env": "ppo_policy_overhead_step_n8"})
+    lines = _with_ratios(times, hopper, {"x_ours": "ppo_rollout_step_n8", "x_free_env": "ppo_policy_overhead_step_n8"})
+    return {**lines, "ppo_rollout_step_n8": (times["ppo_rollout_step_n8"], _threads_field())}
+
+
+def _threads_field() -> dict:
+    """The ``env_threads`` field of our lines: the threads the batched env stepped its robots on."""
+    from train.run import auto_env_threads
+
+    return {"env_threads": auto_env_threads(N_ENVS)}
 
 
 def bench_ppo_learns(runs: int) -> dict:
     """A whole PPO ``learn`` of one rollout per env step on ``VisoElasticBalance-v0`` and Hopper-v5, interleaved."""
     makers = {"ppo_learn_step_n8": _viscobal_vec_env, "hopper_ppo_learn_step_n8": _hopper_vec_env}
     times = _interleaved(makers, _learn_time, max(3, runs // 20))
-    return _with_ratios(times, "hopper_ppo_learn_step_n8", {"x_ours": "ppo_learn_step_n8"})
+    lines = _with_ratios(times, "hopper_ppo_learn_step_n8", {"x_ours": "ppo_learn_step_n8"})
+    return {**lines, "ppo_learn_step_n8": (times["ppo_learn_step_n8"], _threads_field())}
 
 
 def _with_ratios(times: dict[str, list[float]], hopper: str, over: dict[str, str]) -> dict:

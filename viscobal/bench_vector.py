@@ -4,7 +4,8 @@ Both run N = 32 robots of ``VisoElasticBalance-v0`` with the kwargs of ``bench.b
 (stiff ground, a constant action about the static knee torque, NEXT_STEP autoreset) in the same
 process; each returns per-run times in seconds per *robot* step (a run times ``BATCH`` vector
 steps and divides by ``BATCH`` x 32), so the two medians compare directly with each other and
-with ``env_step`` (one single-env step).
+with ``env_step`` (one single-env step). ``vector_env_step_n32_threaded`` is the batched env
+with ``threads`` = numba's pool size (one per CPU by default; its ``threads`` field).
 """
 
 from __future__ import annotations
@@ -37,14 +38,15 @@ def _per_robot_step(step: Callable[[], object], n: int, runs: int) -> list[float
     return out
 
 
-def _timed(vectorization_mode: str, runs: int) -> list[float]:
+def _timed(vectorization_mode: str, runs: int, **vector_kwargs) -> list[float]:
     import gymnasium as gym
 
     import viscobal_env  # noqa: F401  (registers the ids)
 
     envs = gym.make_vec(
-        "VisoElasticBalance-v0", num_envs=NUM_ROBOTS, vectorization_mode=vectorization_mode, **ENV_KWARGS
-    )
+        "VisoElasticBalance-v0", num_envs=NUM_ROBOTS, vectorization_mode=vectorization_mode,
+        **ENV_KWARGS, **vector_kwargs,
+    )  # fmt: skip
     envs.reset(seed=0)
     actions = _static_actions(NUM_ROBOTS)
     try:
@@ -56,6 +58,14 @@ def _timed(vectorization_mode: str, runs: int) -> list[float]:
 def bench_vector_env_step_n32(runs: int) -> list[float]:
     """One robot's share of a step of the batched ``VisoElasticBalanceVectorEnv`` of 32 robots."""
     return _timed("vector_entry_point", runs)
+
+
+def bench_vector_env_step_n32_threaded(runs: int) -> tuple[list[float], dict]:
+    """``vector_env_step_n32`` with the robots stepped on every thread of numba's pool."""
+    from viscobal_env import thread_pool
+
+    threads = min(NUM_ROBOTS, thread_pool.pool_size())
+    return _timed("vector_entry_point", runs, threads=threads), {"threads": threads}
 
 
 def bench_sync_vector_env_step_n32(runs: int) -> list[float]:

@@ -27,7 +27,7 @@ import numpy as np
 
 from viscobal_env import env_kernels as ek
 from viscobal_env import kernels as k
-from viscobal_env import validation
+from viscobal_env import thread_pool, validation
 from viscobal_env.actions import (
     ACTION_STATE_SIZE,
     DEFAULT_ACTION_SCALE,
@@ -162,6 +162,9 @@ class RobotBatch:
     ) -> None:
         n = validation.integer("num_robots", num_robots, 1)
         self.num_robots = n
+        #: ``run`` steps the robots on this many threads of numba's pool (the vector env's
+        #: ``threads``, at most N and the pool's size); 1: on the calling thread. Same results.
+        self.threads = 1
         # the randomisation's arguments (and their defaults) are the fields of ``Randomization``
         self.randomization = Randomization(**randomization)
         self.reward = Reward(reward, reward_weights, reward_widths)
@@ -300,15 +303,24 @@ class RobotBatch:
         return (0 if finite else ek.ACTIONS_NONFINITE) | (ek.ACTIONS_PENDING if pending.any() else 0)
 
     def run(self, mask: np.ndarray) -> None:
-        """Step every robot of the bool ``mask`` with its (finite) ``actions[i]``: one compiled call."""
+        """Step every robot of the bool ``mask`` with its (finite) ``actions[i]``: one compiled call.
+
+        With ``threads`` > 1 the call spreads the robots over that many threads
+        (``env_kernels.env_batch_step_threaded``), unless this process cannot use numba's pool
+        (``thread_pool.pool_usable``: forked from the process that uses it).
+        """
         work = self.work
         for i in self._noisy_rows:
             if mask[i]:
                 self.rngs[i].standard_normal(out=work[i, ek.W_NORMALS : ek.W_NORMALS + 11])
-        ek.env_batch_step(
+        args = (
             self.model.packed, self.sp, self.x, self.terms, self.actions, mask, work, self.obs, self.out,
             self.obs32, self.torque_limits, OBS_BOUNDS64, OBS_BOX32, self.cfg,
         )  # fmt: skip
+        if self.threads > 1 and thread_pool.pool_usable():
+            ek.env_batch_step_threaded(self.threads, *args)
+        else:
+            ek.env_batch_step(*args)
 
     # ---- results ----------------------------------------------------------------------------------
     def reason(self, i: int) -> str:

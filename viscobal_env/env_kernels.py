@@ -11,11 +11,14 @@ the action map (``viscobal_env.actions.action_command``), ``env_control_step``, 
 costs, the termination checks and the reward terms (``viscobal_env.rewards.reward_terms``);
 then the (noisy) observation. The single env is the N = 1 case of this call
 (``viscobal_env.env_core``), so single and batched robots do the same floating-point work.
+``env_batch_step_threaded`` is the same call with the robots spread over threads of numba's
+pool (``viscobal_env.thread_pool``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import prange
 
 from viscobal_env.actions import ACTION_PARAMS_SIZE, ACTION_STATE_SIZE, action_command
 from viscobal_env.jit import kernel
@@ -374,6 +377,25 @@ def env_batch_step(p, sp, x, terms, actions, mask, work, obs, out, obs32, limits
             env_robot_step(
                 p, sp[i], x[i], terms[i], actions[i], work[i], obs[i], out[i], obs32[i], limits, bounds, box32, cfg
             )
+
+
+@kernel(parallel=True)
+def env_batch_step_threaded(threads, p, sp, x, terms, actions, mask, work, obs, out, obs32, limits, bounds, box32, cfg):
+    """``env_batch_step`` on ``threads`` threads of numba's pool: thread t steps robots t, t + threads, ...
+
+    The robots share nothing a step writes (each has its own rows; ``p``, ``limits``,
+    ``bounds``, ``box32`` and ``cfg`` are read only), and each robot's step is the same compiled
+    ``env_robot_step`` as in ``env_batch_step``, so the results are the same bits whatever the
+    number of threads (``tests/test_vector_env.py``). Interleaving the robots spreads the costlier
+    ones (noisy, pushed) over the threads.
+    """
+    n = x.shape[0]
+    for t in prange(threads):
+        for i in range(t, n, threads):
+            if mask[i]:
+                env_robot_step(
+                    p, sp[i], x[i], terms[i], actions[i], work[i], obs[i], out[i], obs32[i], limits, bounds, box32, cfg
+                )
 
 
 #: ``load_actions``'s flags: some action entry is NaN or infinite; some robot has no episode.

@@ -46,6 +46,16 @@ are then in ``episode_ends``, one ``EpisodeEnd(robot, final_obs, final_info, res
 with the single env's own dicts (what an adapter to per-robot infos, such as
 ``agents.sb3_vec_env.SB3VecEnv``, needs: no round trip through arrays over robots).
 
+Threads: with ``threads=k`` (k > 1) the compiled step spreads the robots over k threads of
+numba's pool (``env_kernels.env_batch_step_threaded``): the same bits as on one thread, the
+physics of N robots in about N / k robots' time plus the pool's hand-off
+(``vector_env_step_n32_threaded`` in ``viscobal bench env``). The threads work only inside
+``step`` and idle between steps (GNU OpenMP's spin for a fraction of a millisecond first),
+leaving the CPUs to PyTorch's forward pass and update. Give one thread per CPU the process may
+use, fewer when several training processes share the machine (``viscobal train`` does:
+``--env-threads``). A process forked from one that used the pool steps on one thread
+(``thread_pool``).
+
 Actions: an (N, 4) array of real numbers (any real dtype), each row as the single env's action;
 an all-NaN row is that robot's give-up signal (its episode terminates without stepping), a row
 with some non-finite entries raises ``ValueError`` before any robot steps.
@@ -63,7 +73,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from viscobal_env import env_kernels as ek
-from viscobal_env import validation
+from viscobal_env import thread_pool, validation
 from viscobal_env.env_core import RobotBatch, TaskAttributes
 from viscobal_env.errors import ConfigError
 from viscobal_env.layout import OBS_HIGH, OBS_LOW
@@ -156,6 +166,9 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         step_info: "all" (default: every robot's info at every step), "ends" (only the infos
             of episode ends and resets) or "none" (empty infos; the ends in ``episode_ends``),
             module docstring.
+        threads: step the robots on this many threads (module docstring), at most ``num_envs``
+            and numba's pool size (``NUMBA_NUM_THREADS``, by default the CPU count); 1 (default):
+            on the calling thread.
         **env_kwargs: the single env's task arguments (stiffness_range, ..., episode_duration).
     """
 
@@ -170,9 +183,15 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         render_mode: str | None = None,
         frame_skip: int = 20,
         step_info: str = "all",
+        threads: int = 1,
         **env_kwargs,
     ) -> None:
         n = validation.integer("num_envs", num_envs, 1)
+        pool = thread_pool.pool_size()
+        threads = validation.integer(
+            f"threads (robots stepped at once; at most num_envs = {n} and numba's pool of {pool}, NUMBA_NUM_THREADS)",
+            threads, 1, min(n, pool),
+        )  # fmt: skip
         self.step_info = validation.choice("step_info", step_info, ("all", "ends", "none"))
         if max_episode_steps is not None:
             max_episode_steps = validation.integer("max_episode_steps", max_episode_steps, 1)
@@ -186,6 +205,7 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         if render_mode is not None:
             validation.choice("render_mode", render_mode, self.metadata["render_modes"])
         self.core = core = RobotBatch(n, **env_kwargs)
+        core.threads = threads
         self.num_envs = n
         self.max_episode_steps = max_episode_steps
         self.autoreset_mode = mode

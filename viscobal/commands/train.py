@@ -82,7 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="continue each run from its newest checkpoint (model, VecNormalize statistics, replay buffer, "
         "timestep count) up to --timesteps; settings left out are taken from its card.json (those that decide "
-        "the results must not differ from it; --checkpoint-freq, --vec-env and --torch-threads may)",
+        "the results must not differ from it; --checkpoint-freq, --vec-env, --torch-threads and --env-threads may)",
     )
     parser.add_argument(
         "--eval-freq",
@@ -130,6 +130,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "count made PPO 2.4-10x slower, its threads waiting on each other)",
     )
     parser.add_argument(
+        "--env-threads",
+        type=count(1),
+        help="threads the batched env steps its robots on (the same results with any number; default: the CPUs "
+        "this process may use divided by the runs at once (--jobs), at most --n-envs; with --resume the card's; "
+        "1 for the other vectorisations)",
+    )
+    parser.add_argument(
         "--progress-bar",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -161,7 +168,7 @@ def train_argv(plan, *, resume: bool = False) -> list[str]:
         argv += ["--deploy-alpha", repr(plan.deployment["alpha"])]
         argv += ["--deploy-validation-episodes", str(plan.deployment["validation_episodes"])]
     argv += ["--checkpoint-freq", str(plan.checkpoint_freq), "--vec-env", plan.vec_env]
-    argv += ["--torch-threads", str(plan.torch_threads), "--out", str(c.out)]
+    argv += ["--torch-threads", str(plan.torch_threads), "--env-threads", str(plan.env_threads), "--out", str(c.out)]
     return argv + (["--resume"] if resume else [])
 
 
@@ -195,7 +202,8 @@ def _plans(args: argparse.Namespace) -> list:
             eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, deploy_alpha=args.deploy_alpha,
             deploy_validation_episodes=args.deploy_validation_episodes, checkpoint_freq=args.checkpoint_freq,
             vec_env=args.vec_env,
-            torch_threads=args.torch_threads, progress_bar=progress_bar, resume=args.resume,
+            torch_threads=args.torch_threads, env_threads=args.env_threads,
+            concurrent_runs=min(args.jobs, len(args.seeds)), progress_bar=progress_bar, resume=args.resume,
         )  # fmt: skip
         p = plan(config)
         p.command = train_argv(p)
