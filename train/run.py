@@ -300,7 +300,7 @@ def plan(config: RunConfig) -> Plan:
     vec_env = "auto" if runs["vec_env"] is None else runs["vec_env"]
     if vec_env not in VEC_ENVS:
         raise ConfigError(f"vec_env must be one of {list(VEC_ENVS)}, got {vec_env!r}")
-    planned = Plan(
+    return Plan(
         config=config,
         algorithm=algorithm,
         hyperparams=hp,
@@ -317,7 +317,7 @@ def plan(config: RunConfig) -> Plan:
         ),
         vec_env=vec_env,
         torch_threads=_at_least("torch_threads", runs["torch_threads"], 1, 1),
-        env_threads=1,
+        env_threads=_env_threads(config, _vec_env_kind(vec_env, algorithm.env_id, hp), n_envs, runs["env_threads"]),
         deployment=_deployment_settings(
             algorithm.env_id, eval_episodes, given["deploy_alpha"], given["deploy_validation_episodes"]
         ),
@@ -325,20 +325,18 @@ def plan(config: RunConfig) -> Plan:
         checkpoint=checkpoint,
         segment=segment,
     )
-    planned.env_threads = _env_threads(planned, runs["env_threads"])
-    return planned
 
 
-def _env_threads(plan: Plan, resolved: int | None) -> int:
+def _env_threads(config: RunConfig, kind: str, n_envs: int, resolved: int | None) -> int:
     """The run's env threads: the one given (checked), else the card's (if still valid), else ``auto_env_threads``.
 
-    ``resolved`` is the given value or, when resuming without one, the card's. Only the batched
-    env uses threads: another vectorisation runs on 1, and refuses a given value above 1.
+    ``kind`` is the vectorisation (``vec_env_kind``); ``resolved`` the given value or, when
+    resuming without one, the card's. Only the batched env uses threads: another vectorisation
+    runs on 1, and refuses a given value above 1.
     """
     from viscobal_env import thread_pool
 
-    given = plan.config.env_threads
-    kind = vec_env_kind(plan)
+    given = config.env_threads
     if kind != "batched":
         if given is not None and given != 1:
             raise ConfigError(
@@ -346,15 +344,15 @@ def _env_threads(plan: Plan, resolved: int | None) -> int:
                 f"threads), got {given}"
             )
         return 1
-    high = min(plan.n_envs, thread_pool.pool_size())
+    high = min(n_envs, thread_pool.pool_size())
     if given is not None and not 1 <= given <= high:
         raise ConfigError(
-            f"env_threads must be in [1, {high}] (at most n_envs = {plan.n_envs} and numba's pool of "
+            f"env_threads must be in [1, {high}] (at most n_envs = {n_envs} and numba's pool of "
             f"{thread_pool.pool_size()} threads, NUMBA_NUM_THREADS), got {given}"
         )
     if resolved is not None and 1 <= resolved <= high:  # given, or the card's if this machine can run it
         return resolved
-    return auto_env_threads(plan.n_envs, plan.config.concurrent_runs)
+    return auto_env_threads(n_envs, config.concurrent_runs)
 
 
 def _apply_card(config: RunConfig, given: dict[str, Any], runs: dict[str, Any]) -> tuple:
@@ -470,16 +468,19 @@ def make_env(env_id: str, **env_kwargs):
 
 def vec_env_kind(plan: Plan) -> str:
     """What ``plan.vec_env`` means for this env id and entry: "batched", "dummy" or "subproc"."""
-    kind = plan.vec_env
-    batchable = plan.env_id in BATCHED_ENV_IDS and plan.hyperparams.env_wrapper is None
-    if kind == "auto":
+    return _vec_env_kind(plan.vec_env, plan.env_id, plan.hyperparams)
+
+
+def _vec_env_kind(vec_env: str, env_id: str, hp: Hyperparams) -> str:
+    batchable = env_id in BATCHED_ENV_IDS and hp.env_wrapper is None
+    if vec_env == "auto":
         return "batched" if batchable else "dummy"
-    if kind == "batched" and not batchable:
+    if vec_env == "batched" and not batchable:
         raise ConfigError(
-            f"vec_env='batched' serves {list(BATCHED_ENV_IDS)} without an env_wrapper; {plan.env_id} "
-            f"(env_wrapper {plan.hyperparams.env_wrapper!r}) needs 'dummy' or 'subproc'"
+            f"vec_env='batched' serves {list(BATCHED_ENV_IDS)} without an env_wrapper; {env_id} "
+            f"(env_wrapper {hp.env_wrapper!r}) needs 'dummy' or 'subproc'"
         )
-    return kind
+    return vec_env
 
 
 def _vec_env(plan: Plan, monitor_dir: Path):
