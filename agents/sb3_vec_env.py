@@ -106,7 +106,8 @@ class SB3VecEnv(VecEnv):
             ``ResultsWriter``: a ``.monitor.csv`` suffix is added unless the name ends in
             ``monitor.csv``), or None.
         monitor_info_keywords: with ``monitor``, final-info keys to copy into each episode record.
-        **env_kwargs: the single env's arguments (stiffness_range, noise_probability, ...).
+        **env_kwargs: the single env's arguments (stiffness_range, noise_probability, ...) and the vector
+            env's ``threads`` (its robots stepped on that many threads, the same results).
     """
 
     def __init__(
