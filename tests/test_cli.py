@@ -50,6 +50,25 @@ def test_bench_prints_json_lines():
         assert set(row) == {"name", "median_us", "p90_us", "runs"} and row["median_us"] > 0
 
 
+def test_the_vector_lines_are_timed_in_turns_and_carry_their_ratios(monkeypatch):
+    from viscobal import bench_vector
+    from viscobal_env import thread_pool
+
+    order = []
+    timed = bench_vector._per_robot_step_time
+    monkeypatch.setattr(bench_vector, "_per_robot_step_time", lambda envs, a: order.append(envs) or timed(envs, a))
+    lines = bench_vector.bench_vector_envs(runs=3)
+    assert list(lines) == ["vector_env_step_n32", "vector_env_step_n32_threaded", "sync_vector_env_step_n32"]
+    assert order[:3] * 6 == order and len(set(map(id, order[:3]))) == 3  # 3 warm-up rounds, then 3 timed, in turns
+    one, (threaded, fields), (sync, sync_fields) = lines.values()
+    assert fields == {
+        "threads": min(32, thread_pool.pool_size()),
+        "x_one_thread": round(float(np.median(one)) / float(np.median(threaded)), 3),
+    }
+    assert sync_fields == {"x_batched": round(float(np.median(sync)) / float(np.median(one)), 3)}
+    assert len(one) == len(threaded) == len(sync) == 3 and min(one + threaded + sync) > 0
+
+
 def test_the_train_suite_times_its_lines_in_turns_and_reports_the_hopper_ratio(monkeypatch):
     """The compared lines share each slow spell of the machine: one rollout each per round."""
     import io

@@ -15,11 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from viscobal.bench_train import TRAIN_SUITE
-from viscobal.bench_vector import (
-    bench_sync_vector_env_step_n32,
-    bench_vector_env_step_n32,
-    bench_vector_env_step_n32_threaded,
-)
+from viscobal.bench_vector import bench_vector_envs
 from viscobal_env.config import SimConfig
 from viscobal_env.errors import ConfigError
 from viscobal_env.model import BipedModel, ModelTerms
@@ -399,9 +395,7 @@ SUITES: dict[str, dict[str, Callable[[int], list[float] | tuple | dict]]] = {
         "residual_env_step": bench_residual_env_step,
         "residual_env_reset": bench_residual_env_reset,
         "env_render_rgb_array": bench_env_render_rgb_array,
-        "vector_env_step_n32": bench_vector_env_step_n32,
-        "vector_env_step_n32_threaded": bench_vector_env_step_n32_threaded,
-        "sync_vector_env_step_n32": bench_sync_vector_env_step_n32,
+        "vector_envs": bench_vector_envs,  # vector_env_step_n32, its threaded variant, sync_vector_env_step_n32
         "hopper_v5_step": bench_hopper_v5_step,
     },
 }

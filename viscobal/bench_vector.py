@@ -1,17 +1,25 @@
 """Benchmarks of the batched vector env against Gymnasium's ``SyncVectorEnv`` of single envs.
 
-Both run N = 32 robots of ``VisoElasticBalance-v0`` with the kwargs of ``bench.bench_env_step``
-(stiff ground, a constant action about the static knee torque, NEXT_STEP autoreset) in the same
-process; each returns per-run times in seconds per *robot* step (a run times ``BATCH`` vector
-steps and divides by ``BATCH`` x 32), so the two medians compare directly with each other and
-with ``env_step`` (one single-env step). ``vector_env_step_n32_threaded`` is the batched env
-with ``threads`` = numba's pool size (one per CPU by default; its ``threads`` field).
+All three lines run N = 32 robots of ``VisoElasticBalance-v0`` with the kwargs of
+``bench.bench_env_step`` (stiff ground, a constant action about the static knee torque,
+NEXT_STEP autoreset) in the same process, in per-run times in seconds per *robot* step (a run
+times ``BATCH`` vector steps and divides by ``BATCH`` x 32), so that their medians compare
+directly with each other and with ``env_step`` (one single-env step):
+
+- ``vector_env_step_n32``: the batched ``VisoElasticBalanceVectorEnv``, one thread;
+- ``vector_env_step_n32_threaded``: the same with ``threads`` = numba's pool size (one per CPU
+  by default; its ``threads`` field), and ``x_one_thread``, the first line's median over its own;
+- ``sync_vector_env_step_n32``: Gymnasium's ``SyncVectorEnv`` of 32 single envs (``gym.make``),
+  and ``x_batched``, its median over the first line's.
+
+The three envs take turns, one run each per round, so that a slow spell of the machine falls on
+all of them alike and the ratios compare the envs, not the moments they ran at.
 """
 
 from __future__ import annotations
 
+import statistics
 import time
-from collections.abc import Callable
 
 import numpy as np
 
@@ -26,19 +34,7 @@ def _static_actions(n: int) -> np.ndarray:
     return actions
 
 
-def _per_robot_step(step: Callable[[], object], n: int, runs: int) -> list[float]:
-    for _ in range(3):  # warm up (compiled kernels, first allocations)
-        step()
-    out = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        for _ in range(BATCH):
-            step()
-        out.append((time.perf_counter() - t0) / (BATCH * n))
-    return out
-
-
-def _timed(vectorization_mode: str, runs: int, **vector_kwargs) -> list[float]:
+def _make(vectorization_mode: str, **vector_kwargs):
     import gymnasium as gym
 
     import viscobal_env  # noqa: F401  (registers the ids)
@@ -48,26 +44,49 @@ def _timed(vectorization_mode: str, runs: int, **vector_kwargs) -> list[float]:
         **ENV_KWARGS, **vector_kwargs,
     )  # fmt: skip
     envs.reset(seed=0)
-    actions = _static_actions(NUM_ROBOTS)
-    try:
-        return _per_robot_step(lambda: envs.step(actions), NUM_ROBOTS, runs)
-    finally:
-        envs.close()
+    return envs
 
 
-def bench_vector_env_step_n32(runs: int) -> list[float]:
-    """One robot's share of a step of the batched ``VisoElasticBalanceVectorEnv`` of 32 robots."""
-    return _timed("vector_entry_point", runs)
+def _per_robot_step_time(envs, actions: np.ndarray) -> float:
+    """Seconds per robot step of ``BATCH`` vector steps of ``envs``."""
+    t0 = time.perf_counter()
+    for _ in range(BATCH):
+        envs.step(actions)
+    return (time.perf_counter() - t0) / (BATCH * NUM_ROBOTS)
 
 
-def bench_vector_env_step_n32_threaded(runs: int) -> tuple[list[float], dict]:
-    """``vector_env_step_n32`` with the robots stepped on every thread of numba's pool."""
+def bench_vector_envs(runs: int) -> dict:
+    """The three lines of the module docstring, measured in turns."""
     from viscobal_env import thread_pool
 
     threads = min(NUM_ROBOTS, thread_pool.pool_size())
-    return _timed("vector_entry_point", runs, threads=threads), {"threads": threads}
-
-
-def bench_sync_vector_env_step_n32(runs: int) -> list[float]:
-    """One robot's share of a step of Gymnasium's ``SyncVectorEnv`` of 32 single envs (``gym.make``)."""
-    return _timed("sync", runs)
+    envs = {
+        "vector_env_step_n32": _make("vector_entry_point"),
+        "vector_env_step_n32_threaded": _make("vector_entry_point", threads=threads),
+        "sync_vector_env_step_n32": _make("sync"),
+    }
+    actions = _static_actions(NUM_ROBOTS)
+    times: dict[str, list[float]] = {name: [] for name in envs}
+    try:
+        for _ in range(3):  # warm up (compiled kernels, first allocations)
+            for env in envs.values():
+                _per_robot_step_time(env, actions)
+        for _ in range(runs):
+            for name, env in envs.items():
+                times[name].append(_per_robot_step_time(env, actions))
+    finally:
+        for env in envs.values():
+            env.close()
+    medians = {name: statistics.median(t) for name, t in times.items()}
+    one = medians["vector_env_step_n32"]
+    return {
+        "vector_env_step_n32": times["vector_env_step_n32"],
+        "vector_env_step_n32_threaded": (
+            times["vector_env_step_n32_threaded"],
+            {"threads": threads, "x_one_thread": round(one / medians["vector_env_step_n32_threaded"], 3)},
+        ),
+        "sync_vector_env_step_n32": (
+            times["sync_vector_env_step_n32"],
+            {"x_batched": round(medians["sync_vector_env_step_n32"] / one, 3)},
+        ),
+    }
