@@ -17,6 +17,7 @@ from stable_baselines3.common.logger import configure as configure_logger
 
 import viscobal_env
 from viscobal.cli import build_parser, main
+from viscobal_env import thread_pool
 from viscobal_env.errors import ConfigError
 
 torch.set_num_threads(1)
@@ -122,8 +123,8 @@ def test_resume_continues_the_timestep_count(ppo_run, tmp_path, capsys):
     assert (card["settings"]["checkpoint_freq"], card["vec_env"], card["torch_threads"]) == (500_000, "batched", 1)
     from train.run import RunConfig, auto_env_threads, plan
 
-    threads = auto_env_threads(2)  # the CPUs this process may use, at most n_envs = 2
-    assert card["env_threads"] == threads
+    threads = auto_env_threads(2)  # 2 robot-ms of physics a step: below MIN_THREADED_ROBOT_MS, one thread
+    assert card["env_threads"] == threads == 1
     assert f"--checkpoint-freq 500000 --vec-env batched --torch-threads 1 --env-threads {threads}" in card["command"]
     changed = plan(RunConfig("ppo", 0, out, timesteps=4096, checkpoint_freq=1024, vec_env="dummy", torch_threads=2,
                              resume=True))  # fmt: skip
@@ -137,6 +138,19 @@ def test_resume_continues_the_timestep_count(ppo_run, tmp_path, capsys):
     assert load_agent(run_dir).model.num_timesteps == 3072
     assert main(["train", "ppo", "--out", str(out), "--resume", "--no-progress-bar"]) == 0  # up to the card's target
     assert "already at 3072 >= 3072 timesteps; nothing to do" in capsys.readouterr().out
+
+
+def test_env_threads_by_default_share_the_cpus_when_a_step_holds_enough_physics(tmp_path):
+    from train.run import MIN_THREADED_ROBOT_MS, RunConfig, auto_env_threads, plan, usable_cpus
+
+    cpus = min(usable_cpus(), thread_pool.pool_size())
+    assert auto_env_threads(8) == 1 and auto_env_threads(MIN_THREADED_ROBOT_MS - 1) == 1  # too little to share
+    assert auto_env_threads(8, 10) == min(8, cpus) and auto_env_threads(64) == min(64, cpus)
+    assert auto_env_threads(8, 10, concurrent_runs=usable_cpus()) == 1  # --jobs as many as CPUs: one each
+    shipped = plan(RunConfig("ppo", 0, tmp_path))  # the shipped entry: 8 envs, 10 ms a step
+    assert (shipped.n_envs, shipped.env_kwargs["policy_period"]) == (8, 10)
+    assert shipped.env_threads == min(8, cpus)
+    assert plan(RunConfig("residual-ppo", 0, tmp_path)).env_threads == 1  # a DummyVecEnv
 
 
 def test_resume_of_a_card_without_recorded_evaluation_settings_takes_those_in_effect(ppo_run, tmp_path):
@@ -201,6 +215,14 @@ def test_batched_env_trains_as_a_dummy_vec_env_of_single_envs(ppo_run, tmp_path)
     batched_params = load_agent(ppo_run).model.policy.state_dict()
     for name, value in load_agent(dummy).model.policy.state_dict().items():
         torch.testing.assert_close(value, batched_params[name], rtol=0, atol=0)  # same process, same ops
+    if thread_pool.pool_size() >= 2:  # and on threads: the same again
+        threaded = tmp_path / "threaded"
+        assert _train(threaded, *args[:-2], "--env-threads", "2") == 0
+        run_dir = threaded / "ppo" / "seed-0"
+        assert json.loads((run_dir / "card.json").read_text())["env_threads"] == 2
+        assert [{k: v for k, v in row.items() if k != "wall_time_s"} for row in _eval_rows(run_dir)] == strip
+        for name, value in load_agent(run_dir).model.policy.state_dict().items():
+            torch.testing.assert_close(value, batched_params[name], rtol=0, atol=0)
 
 
 def test_residual_ppo_smoke(tmp_path):

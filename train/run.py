@@ -40,8 +40,9 @@ compiled call steps every robot, robot i the single env reset with seed base + i
 (n_envs 8), rollout collection per env step: ~60 us batched (``viscobal bench train``), ~110 us
 DummyVecEnv, ~420 us SubprocVecEnv (whose pipe round trip per step costs more than the env
 step it would parallelise); "batched", "dummy" and "subproc" force one. The batched env steps
-its robots on ``env_threads`` threads (``--env-threads``; by default ``auto_env_threads``: the
-CPUs the process may use divided by the runs at once), with the same results on any number.
+its robots on ``env_threads`` threads (``--env-threads``; by default ``auto_env_threads``: one
+for less than ``MIN_THREADED_ROBOT_MS`` of physics per step, else the CPUs the process may use
+divided by the runs at once), with the same results on any number.
 """
 
 from __future__ import annotations
@@ -117,15 +118,28 @@ def usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def auto_env_threads(n_envs: int, concurrent_runs: int = 1) -> int:
-    """The batched env's threads by default: the CPUs each of ``concurrent_runs`` runs may use, at most ``n_envs``.
+#: The least physics per batched step, in robot-milliseconds (n_envs x policy_period), worth
+#: spreading over threads by default: a step of 32 holds ~150 us of compiled work, of which a
+#: second thread saves far more than the pool's hand-off costs (~10-20 us on the project's 2-core
+#: machines). Below it the hand-off and the waking of the pool's threads eat the gain: n_envs 8
+#: at 1 ms per step (8) ran PPO's rollouts no faster on 2 threads (-1.4 us per env step, paired
+#: median over 40 interleaved rounds), n_envs 8 at 10 ms (80, the shipped PPO entry) 1-15 %
+#: faster, and 32 robots at 1 ms stepped 1.05-1.4x faster (``viscobal bench env``).
+MIN_THREADED_ROBOT_MS = 32
 
-    Bounded by numba's pool (``viscobal_env.thread_pool.pool_size``). The env's threads work only
-    while it steps, and torch (one thread by default) works only between steps, so a run uses
-    its share of the CPUs for both.
+
+def auto_env_threads(n_envs: int, policy_period: int = 1, concurrent_runs: int = 1) -> int:
+    """The batched env's threads by default: 1 below ``MIN_THREADED_ROBOT_MS``, else the CPUs a run may use.
+
+    ``n_envs`` robots stepped ``policy_period`` ms each per env step; ``concurrent_runs`` runs
+    share the CPUs this process may use; at most ``n_envs`` threads and numba's pool
+    (``viscobal_env.thread_pool.pool_size``). The env's threads work only while it steps, and torch
+    (one thread by default) only between steps, so a run uses its share of the CPUs for both.
     """
     from viscobal_env import thread_pool
 
+    if n_envs * policy_period < MIN_THREADED_ROBOT_MS:
+        return 1
     return max(1, min(n_envs, thread_pool.pool_size(), usable_cpus() // max(1, concurrent_runs)))
 
 
@@ -160,7 +174,8 @@ class RunConfig:
         vec_env: "auto", "batched", "dummy" or "subproc" (module docstring); None: "auto".
         torch_threads: ``torch.set_num_threads`` of the run; None: 1.
         env_threads: the batched env's ``threads`` (robots stepped at once; the same results
-            with any number); None: ``auto_env_threads`` for ``concurrent_runs`` runs at once.
+            with any number); None: ``auto_env_threads`` for ``concurrent_runs`` runs at once and
+            the env kwargs' ``policy_period``.
             Other vectorisations step on one thread.
         concurrent_runs: how many runs share the machine (``--jobs``), for the default env_threads.
         progress_bar: SB3's progress bar (tqdm + rich).
@@ -300,6 +315,8 @@ def plan(config: RunConfig) -> Plan:
     vec_env = "auto" if runs["vec_env"] is None else runs["vec_env"]
     if vec_env not in VEC_ENVS:
         raise ConfigError(f"vec_env must be one of {list(VEC_ENVS)}, got {vec_env!r}")
+    kind = _vec_env_kind(vec_env, algorithm.env_id, hp)
+    env_threads = _env_threads(config, kind, n_envs, env_kwargs.get("policy_period", 1), runs["env_threads"])
     return Plan(
         config=config,
         algorithm=algorithm,
@@ -317,7 +334,7 @@ def plan(config: RunConfig) -> Plan:
         ),
         vec_env=vec_env,
         torch_threads=_at_least("torch_threads", runs["torch_threads"], 1, 1),
-        env_threads=_env_threads(config, _vec_env_kind(vec_env, algorithm.env_id, hp), n_envs, runs["env_threads"]),
+        env_threads=env_threads,
         deployment=_deployment_settings(
             algorithm.env_id, eval_episodes, given["deploy_alpha"], given["deploy_validation_episodes"]
         ),
@@ -327,10 +344,11 @@ def plan(config: RunConfig) -> Plan:
     )
 
 
-def _env_threads(config: RunConfig, kind: str, n_envs: int, resolved: int | None) -> int:
+def _env_threads(config: RunConfig, kind: str, n_envs: int, policy_period: Any, resolved: int | None) -> int:
     """The run's env threads: the one given (checked), else the card's (if still valid), else ``auto_env_threads``.
 
-    ``kind`` is the vectorisation (``vec_env_kind``); ``resolved`` the given value or, when
+    ``kind`` is the vectorisation (``vec_env_kind``); ``policy_period`` the env kwargs' (the
+    env checks it: anything but an int counts as 1 here); ``resolved`` the given value or, when
     resuming without one, the card's. Only the batched env uses threads: another vectorisation
     runs on 1, and refuses a given value above 1.
     """
@@ -352,7 +370,9 @@ def _env_threads(config: RunConfig, kind: str, n_envs: int, resolved: int | None
         )
     if resolved is not None and 1 <= resolved <= high:  # given, or the card's if this machine can run it
         return resolved
-    return auto_env_threads(n_envs, config.concurrent_runs)
+    if not isinstance(policy_period, int) or isinstance(policy_period, bool) or policy_period < 1:
+        policy_period = 1
+    return auto_env_threads(n_envs, policy_period, config.concurrent_runs)
 
 
 def _apply_card(config: RunConfig, given: dict[str, Any], runs: dict[str, Any]) -> tuple:

@@ -7,7 +7,8 @@ checks) with n_envs = 8 on the env's default settings (one 1 ms control step per
 the Hopper-v5 lines differ from ours only by the env and its vectorisation: ours run on the
 batched env as ``viscobal train`` does for one run (``SB3VecEnv`` with ``step_info="ends"``,
 recording SB3's Monitor statistics itself, its robots stepped on ``train.run.auto_env_threads``
-threads: one per CPU the process may use, the line's ``env_threads`` field), Hopper on SB3's
+threads, the line's ``env_threads`` field: one, as 8 robots of 1 ms a step are too little work
+to share), Hopper on SB3's
 ``DummyVecEnv`` of ``Monitor``-ed envs (one thread: MuJoCo steps one env at a time there).
 ``*_rollout_step_n8`` times ``model.collect_rollouts`` over one rollout (8 x 256 env steps,
 policy forward included, no update); ``*_learn_step_n8`` times a whole ``model.learn`` of one
