@@ -2,6 +2,7 @@
 
 import copy
 import csv
+import importlib
 import json
 import re
 import shutil
@@ -151,6 +152,33 @@ def test_env_threads_by_default_share_the_cpus_when_a_step_holds_enough_physics(
     assert (shipped.n_envs, shipped.env_kwargs["policy_period"]) == (8, 10)
     assert shipped.env_threads == min(8, cpus)
     assert plan(RunConfig("residual-ppo", 0, tmp_path)).env_threads == 1  # a DummyVecEnv
+
+
+def test_env_threads_by_default_stay_one_on_numbas_slow_workqueue_layer(monkeypatch):
+    from numba.core import config as numba_config
+
+    from train.run import auto_env_threads
+
+    def layer(name):
+        monkeypatch.setattr(numba_config, "THREADING_LAYER", name)
+        thread_pool.fast_layer_available.cache_clear()
+        return thread_pool.fast_layer_available()
+
+    def loads(module):
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            return False
+        return True
+
+    omp, tbb = loads("numba.np.ufunc.omppool"), loads("numba.np.ufunc.tbbpool")
+    try:
+        assert layer("workqueue") is False and auto_env_threads(8, 10) == 1
+        assert layer("omp") is omp and layer("tbb") is tbb and layer("forksafe") is tbb
+        assert layer("threadsafe") is layer("default") is (omp or tbb)
+    finally:
+        monkeypatch.undo()
+        thread_pool.fast_layer_available.cache_clear()
 
 
 def test_resume_of_a_card_without_recorded_evaluation_settings_takes_those_in_effect(ppo_run, tmp_path):

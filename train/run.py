@@ -133,12 +133,13 @@ def auto_env_threads(n_envs: int, policy_period: int = 1, concurrent_runs: int =
 
     ``n_envs`` robots stepped ``policy_period`` ms each per env step; ``concurrent_runs`` runs
     share the CPUs this process may use; at most ``n_envs`` threads and numba's pool
-    (``viscobal_env.thread_pool.pool_size``). The env's threads work only while it steps, and torch
+    (``viscobal_env.thread_pool.pool_size``); 1 if numba's pool would run on its slow
+    "workqueue" layer (``thread_pool.fast_layer_available``). The env's threads work only while it steps, and torch
     (one thread by default) only between steps, so a run uses its share of the CPUs for both.
     """
     from viscobal_env import thread_pool
 
-    if n_envs * policy_period < MIN_THREADED_ROBOT_MS:
+    if n_envs * policy_period < MIN_THREADED_ROBOT_MS or not thread_pool.fast_layer_available():
         return 1
     return max(1, min(n_envs, thread_pool.pool_size(), usable_cpus() // max(1, concurrent_runs)))
 

@@ -12,8 +12,10 @@ steps on its calling thread instead, with the same results, and says so once.
 
 from __future__ import annotations
 
+import importlib
 import os
 import warnings
+from functools import cache
 
 from numba.core import config as numba_config
 
@@ -24,6 +26,37 @@ _warned_pid: int | None = None
 def pool_size() -> int:
     """The number of threads of numba's pool (``NUMBA_NUM_THREADS``)."""
     return int(numba_config.NUMBA_NUM_THREADS)
+
+
+#: numba's threading layers that hand work over in microseconds, by the module that runs each.
+_FAST_LAYERS = {"tbb": "numba.np.ufunc.tbbpool", "omp": "numba.np.ufunc.omppool"}
+
+
+@cache
+def fast_layer_available() -> bool:
+    """True if numba's pool will run on TBB or OpenMP, not on its own "workqueue" layer.
+
+    Workqueue's hand-off costs more than the physics it shares (docs/performance.md: 8 robots
+    took 23 us per robot step on 2 threads against 6 on one), so threads are worth it only on
+    the other two. Follows numba's choice: ``NUMBA_THREADING_LAYER`` (a layer's name, or "safe"
+    / "forksafe" for TBB only, "threadsafe" / "default" for TBB or OpenMP) and which layers load.
+    """
+    layer = numba_config.THREADING_LAYER
+    if layer in _FAST_LAYERS:
+        candidates = [layer]
+    elif layer in ("safe", "forksafe"):
+        candidates = ["tbb"]
+    elif layer in ("default", "threadsafe"):
+        candidates = [name for name in numba_config.THREADING_LAYER_PRIORITY if name in _FAST_LAYERS]
+    else:  # "workqueue"
+        return False
+    for name in candidates:
+        try:
+            importlib.import_module(_FAST_LAYERS[name])
+        except ImportError:  # its library (libtbb, libgomp) is not installed
+            continue
+        return True
+    return False
 
 
 def pool_usable() -> bool:

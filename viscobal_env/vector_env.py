@@ -54,7 +54,9 @@ physics of N robots in about N / k robots' time plus the pool's hand-off
 leaving the CPUs to PyTorch's forward pass and update. Give one thread per CPU the process may
 use, fewer when several training processes share the machine (``viscobal train`` does:
 ``--env-threads``). A process forked from one that used the pool steps on one thread
-(``thread_pool``).
+(``thread_pool``). The pool must run on TBB or OpenMP (numba's choice when either is
+installed): on numba's fallback "workqueue" layer threads cost more than they save
+(``thread_pool.fast_layer_available``).
 
 Actions: an (N, 4) array of real numbers (any real dtype), each row as the single env's action;
 an all-NaN row is that robot's give-up signal (its episode terminates without stepping), a row
