@@ -570,6 +570,7 @@ def test_threads_step_the_robots_to_the_same_bits_as_one_thread():
     _assert_identical(_threaded_run(1, seeds, actions, set_threads=3), one)  # robots {0, 3}, {1, 4}, {2}
     if thread_pool.pool_size() >= 2:
         _assert_identical(_threaded_run(2, seeds, actions), one)
+        assert VisoElasticBalanceVectorEnv(2, threads=2).threads == 2
 
 
 def test_threads_are_checked_against_the_batch_and_numbas_pool():

@@ -240,6 +240,11 @@ class VisoElasticBalanceVectorEnv(TaskAttributes, VectorEnv):
         return self._rngs[i]
 
     @property
+    def threads(self) -> int:
+        """The threads ``step`` spreads the robots over (the constructor's ``threads``)."""
+        return self.core.threads
+
+    @property
     def np_random(self) -> tuple[np.random.Generator, ...]:
         """The robots' generators (as ``SyncVectorEnv``: one per sub-env)."""
         return tuple(self._robot_rng(i) for i in range(self.num_envs))
