@@ -50,13 +50,13 @@ Threads: with ``threads=k`` (k > 1) the compiled step spreads the robots over k 
 numba's pool (``env_kernels.env_batch_step_threaded``): the same bits as on one thread, the
 physics of N robots in about N / k robots' time plus the pool's hand-off
 (``vector_env_step_n32_threaded`` in ``viscobal bench env``). The threads work only inside
-``step`` and idle between steps (GNU OpenMP's spin for a fraction of a millisecond first),
-leaving the CPUs to PyTorch's forward pass and update. Give one thread per CPU the process may
-use, fewer when several training processes share the machine (``viscobal train`` does:
-``--env-threads``). A process forked from one that used the pool steps on one thread
-(``thread_pool``). The pool must run on TBB or OpenMP (numba's choice when either is
-installed): on numba's fallback "workqueue" layer threads cost more than they save
-(``thread_pool.fast_layer_available``).
+``step``; between steps they spin a while, then sleep, and waking them costs: threads pay when
+a step holds enough physics (inside SB3's PPO on 2 vCPUs, not for 8 robots of 1 ms; measured in
+docs/performance.md). Give one thread per CPU the process may use, fewer when several training
+processes share the machine (``viscobal train`` decides by both: ``--env-threads``). A process
+forked from one that used the pool steps on one thread (``thread_pool``). The pool must run on
+TBB or OpenMP (numba's choice when either is installed): on numba's fallback "workqueue" layer
+threads cost more than they save (``thread_pool.fast_layer_available``).
 
 Actions: an (N, 4) array of real numbers (any real dtype), each row as the single env's action;
 an all-NaN row is that robot's give-up signal (its episode terminates without stepping), a row

@@ -132,9 +132,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--env-threads",
         type=count(1),
-        help="threads the batched env steps its robots on (the same results with any number; default: the CPUs "
-        "this process may use divided by the runs at once (--jobs), at most --n-envs; with --resume the card's; "
-        "1 for the other vectorisations)",
+        help="threads the batched env steps its robots on (the same results with any number; default: 1 when a "
+        "step holds less than 32 robot-milliseconds of physics (n_envs x policy_period) or numba has no TBB/OpenMP, "
+        "else the CPUs this process may use divided by the runs at once (--jobs), at most --n-envs; with --resume "
+        "the card's; 1 for the other vectorisations)",
     )
     parser.add_argument(
         "--progress-bar",
