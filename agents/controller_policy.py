@@ -236,6 +236,42 @@ class ControllerPolicy:
             self._serve(1)
         return self._act(0, obs, bool(episode_start))
 
+    def compiled_steps(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None:
+        """The arrays to run sub-env 0's next control steps in a caller's compiled loop, or None.
+
+        (estimator arrays, controller arrays): ``KinematicEstimator.kernel_arguments`` and
+        ``TsidAdm.kernel_arguments``, for ``agents.residual``'s compiled period. Only for one
+        sub-env served, TSID-Adm with the kinematic estimator on the compiled QP, started and not
+        failed; the caller then books the steps with ``count_steps`` (and a failed one with
+        ``fail_step``), so that this policy ends as if ``act`` had run each of them.
+        """
+        if self.controller != "tsid-adm" or self.estimator != "kinematic" or len(self._controllers) != 1:
+            return None
+        ctrl = self._controllers[0]
+        if ctrl is None or self.failures[0] is not None:
+            return None
+        arrays = ctrl.kernel_arguments()
+        return None if arrays is None else (ctrl.estimator.kernel_arguments(), arrays)
+
+    def count_steps(self, n: int, ang_mom: float, theta: float) -> None:
+        """Book ``n`` control steps run compiled (``compiled_steps``); the last estimate's scalars."""
+        self._steps[0] += n
+        self._controllers[0].estimator.record(ang_mom, theta)
+
+    def fail_step(self, failed: int) -> np.ndarray:
+        """Book a compiled control step whose QP ``failed`` (1 force, 2 whole-body): the give-up action.
+
+        What ``act`` does when the controller raises: the failure recorded in ``failures[0]``
+        with the step's time, and the all-NaN action.
+        """
+        t = self._steps[0] * CONTROL_PERIOD
+        self._steps[0] += 1
+        try:
+            self._controllers[0].raise_failure(failed)
+        except ControllerFailure as exc:
+            self.failures[0] = f"{self.controller} failed at t = {t:.3f} s: {exc}"
+        return _GIVE_UP.copy()
+
     def _serve(self, n: int) -> None:
         """Forget every sub-env and serve ``n`` new ones (each starts at its first observation)."""
         self._controllers = [None] * n

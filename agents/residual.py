@@ -55,6 +55,15 @@ stiffness only sets TSID-Adm's K_f. A reset and first step on a new ground take 
 (``viscobal bench env``'s ``residual_env_reset``); while every new stiffness re-solved the 21
 Riccati equations they took 21-23 ms alone and 0.2-0.35 s with three trainings on the 2 cores.
 
+**Compiled periods.** In the common case -- no gate, a noiseless episode, TSID-Adm with the
+exact state on the compiled QP, no human rendering -- a step's whole period is ONE compiled call
+(``residual_period``): per millisecond the measurement from the observation, the kinematic
+estimate, ``tsid_adm_step``, the base action, the residual's filter, the combination and the
+env's ``env_robot_step``, the same compiled functions on the same buffers as the Python loop
+below, so the same bits (``tests/test_residual_period.py`` runs both on the same episodes);
+``viscobal bench env``'s ``residual_env_step`` went from 251 to 105 us (docs/performance.md).
+Any other case, or a failing base controller's millisecond, goes through the loop:
+
 Each millisecond the wrapper gets the base's action from ``ControllerPolicy.act`` and steps the
 bare env with ``step_quiet``; the env's info is built once per period, for its last millisecond
 (the info of the step; the reward terms are summed from ``last_reward_terms``); the base's
@@ -71,18 +80,24 @@ minus the fall penalty. Nothing is raised, so a training run survives it.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from agents.controller_policy import ControllerPolicy, clip_unit
+from agents.controller_policy import ControllerPolicy, clip_unit, unit_action
 from agents.fall_predictor import FallPredictor, frame
-from viscobal_env.actions import ActionMap
+from controllers import kernels as ck
+from controllers.estimation import kinematic_estimate
+from viscobal_env import env_kernels as ek
+from viscobal_env.actions import ActionMap, action_command
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
 from viscobal_env.config import CONTROL_PERIOD
+from viscobal_env.env_core import OBS_BOUNDS64, OBS_BOX32
 from viscobal_env.errors import ConfigError
 from viscobal_env.jit import kernel
+from viscobal_env.layout import OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.rewards import INFO_KEYS as REWARD_INFO_KEYS
 from viscobal_env.validation import integer, is_real, mapping, real_range
 
@@ -110,6 +125,87 @@ def residual_torques(base, authority, residual):
     for j in range(4):
         out[j] = clip_unit(np.float64(base[j]) + authority * clip_unit(residual[j]))
     return out
+
+
+#: Where the torques are in TSID-Adm's parameter-and-state array (``TsidAdm.kernel_arguments``).
+_TSID_ADM_TAU = ck.TA_SIZE + ck.TAS_TAU
+_INV_LIMITS = 1.0 / TORQUE_LIMITS  # as ControllerPolicy's: action = clip(tau * _INV_LIMITS, -1, 1)
+#: Where each measured quantity starts in the observation (base pose: y, z, theta).
+_POSE, _JOINT_POS = OBSERVATION_STRUCTURE["base_pose"].start, OBSERVATION_STRUCTURE["joint_pos"].start
+_BASE_VEL, _JOINT_VEL = OBSERVATION_STRUCTURE["base_vel"].start, OBSERVATION_STRUCTURE["joint_vel"].start
+_FORCES, _RATES = OBSERVATION_STRUCTURE["contact_forces"].start, OBSERVATION_STRUCTURE["contact_force_rates"].start
+
+
+@kernel
+def _measurement(obs32, meas):
+    """``measurement_from_observation``'s (q, v, f, df) from a float32 observation, into ``meas`` (23,).
+
+    q = (y, z, cos theta, sin theta, joints) with theta widened to float64 first, then v (base
+    velocity, joint velocities), f and df: the same values as the NumPy indexing (``math.cos`` /
+    ``math.sin`` of numba and of Python give the same bits; checked on 700,000 angles).
+    """
+    meas[0] = np.float64(obs32[_POSE])
+    meas[1] = np.float64(obs32[_POSE + 1])
+    theta = np.float64(obs32[_POSE + 2])
+    meas[2] = math.cos(theta)
+    meas[3] = math.sin(theta)
+    for j in range(4):
+        meas[4 + j] = np.float64(obs32[_JOINT_POS + j])
+        meas[11 + j] = np.float64(obs32[_JOINT_VEL + j])
+        meas[15 + j] = np.float64(obs32[_FORCES + j])
+        meas[19 + j] = np.float64(obs32[_RATES + j])
+    for j in range(3):
+        meas[8 + j] = np.float64(obs32[_BASE_VEL + j])
+
+
+@kernel
+def residual_period(
+    n_ms, est_model, est_terms, estimate, ctrl_params, fd_mats, fd_vecs, fd_ints, mats, vecs, ints,
+    smoother_params, smoother_state, residual, authority,
+    p, sp, x, terms, actions, work, obs, out, obs32, limits, bounds, box32, cfg,
+    meas, zeros, smoothed, base, sums,
+):  # fmt: skip
+    """Up to ``n_ms`` milliseconds of the ungated residual env for a noiseless episode, in one call.
+
+    Per millisecond, what the wrapper's Python loop does through ``ControllerPolicy.act`` and
+    ``step_quiet``: the measurement from robot 0's float32 observation ``obs32[0]``
+    (``_measurement``), ``kinematic_estimate``, ``ck.tsid_adm_step`` (STAGE_ALL), the base
+    action ``unit_action`` into ``base``, the residual's filter ``action_command`` into
+    ``smoothed``, ``residual_torques`` with ``authority`` (the residual scale: no gate) into
+    ``actions[0]``, and ``env_robot_step`` on row 0 of the env's arrays; ``sums`` (5,) gets the
+    reward terms (alive, state, snap, fall) and the reward added. It stops after a millisecond
+    that ends the episode, or before the base action of one whose QP failed.
+
+    Returns:
+        (milliseconds completed, the failed QP (0: none; else the failing millisecond's
+        ``tsid_adm_step`` ran but nothing after it), the last estimate's angular momentum and
+        base angle).
+    """
+    ang_mom = 0.0
+    theta = 0.0
+    for k in range(n_ms):
+        _measurement(obs32[0], meas)
+        q = meas[0:8]
+        v = meas[8:15]
+        f = meas[15:19]
+        ang_mom, theta = kinematic_estimate(est_model, q, v, f, meas[19:23], est_terms, estimate)
+        failed = ck.tsid_adm_step(
+            ck.STAGE_ALL, est_terms, estimate, q, v, f, ctrl_params, fd_mats, fd_vecs, fd_ints, mats, vecs, ints
+        )
+        if failed:
+            return k, failed, ang_mom, theta
+        base[:] = unit_action(ctrl_params[_TSID_ADM_TAU : _TSID_ADM_TAU + 4], _INV_LIMITS)
+        action_command(smoother_params, smoother_state, residual, zeros, zeros, smoothed)
+        actions[0, :] = residual_torques(base, authority, smoothed)
+        ek.env_robot_step(
+            p, sp[0], x[0], terms[0], actions[0], work[0], obs[0], out[0], obs32[0], limits, bounds, box32, cfg
+        )
+        for j in range(4):
+            sums[j] += out[0, ek.E_R_ALIVE + j]
+        sums[4] += out[0, ek.E_REWARD]
+        if out[0, ek.E_TERMINATED] == 1.0 or out[0, ek.E_TRUNCATED] == 1.0:
+            return k + 1, 0, ang_mom, theta
+    return n_ms, 0, ang_mom, theta
 
 
 def _check_gate(gate) -> tuple[float, float]:
@@ -188,6 +284,8 @@ class ResidualControllerWrapper(gym.Wrapper):
         else:
             self._smoother = ActionMap("torque", smoothing="lowpass", smoothing_hz=smoothing_hz, dt=CONTROL_PERIOD)
         self.smoothing_hz = smoothing_hz
+        self._meas = np.empty(23)  # residual_period's measurement buffer: (q, v, f, df)
+        self._zeros = np.zeros(4)  # the joint states the residual's filter does not read
         self.gate_com_error = None if gate_com_error is None else _check_gate(gate_com_error)
         self.gate_predictor = gate_predictor
         self._predictor = None if gate_predictor is None else self._check_predictor(gate_predictor)
@@ -241,6 +339,60 @@ class ResidualControllerWrapper(gym.Wrapper):
         }
         return obs, info
 
+    def _finish_millisecond(self, action: np.ndarray, base: np.ndarray, sums: list[float]) -> tuple:
+        """One millisecond once the base's action is known: the residual's filter, the gate, the env step.
+
+        A failed base controller's action is all-NaN, which the env takes as its give-up signal; a
+        closed gate gives the base's torques themselves (already in [-1, 1]; no arithmetic on
+        them). Adds the reward terms and the reward to ``sums``; returns (obs, terminated,
+        truncated, gate).
+        """
+        residual = self._smoother.command(action, None, None)
+        gate = self._gate()
+        total = base if gate == 0.0 else residual_torques(base, gate * self.residual_scale, residual)
+        obs, reward, terminated, truncated = self.env.step_quiet(total)
+        self._obs = obs
+        for j, term in enumerate(self.env.last_reward_terms()):
+            sums[j] += term
+        sums[4] += reward
+        return obs, terminated, truncated, gate
+
+    def _compiled_period(self, action: np.ndarray, sums: list[float]) -> tuple[int, int, np.ndarray] | None:
+        """The period as one compiled call (``residual_period``, module docstring), when it applies.
+
+        None (nothing ran) unless: no gate, the episode's first millisecond done, a noiseless
+        episode under way, no human rendering, and a base that ``ControllerPolicy.compiled_steps``
+        serves. Else (milliseconds completed, the failed QP or 0, the last completed
+        millisecond's base action), with ``sums`` added to and the base, the filter and the env
+        booked as the Python loop books them (a failed millisecond is left to the caller).
+        """
+        env = self.env
+        if self.gate_com_error is not None or self._first or not env.episode_running or env.render_mode == "human":
+            return None
+        core = env.core
+        if core.factors[0].noise:
+            return None
+        arrays = self.base.compiled_steps()
+        if arrays is None:
+            return None
+        estimator, controller = arrays
+        smoother, smoother_state, smoothed = self._smoother.kernel_arguments()
+        base = np.empty(4, dtype=np.float32)
+        period_sums = np.zeros(5)
+        n, failed, ang_mom, theta = residual_period(
+            self.policy_period, *estimator, *controller, smoother, smoother_state,
+            np.ascontiguousarray(action, dtype=np.float64), 1.0 * self.residual_scale,
+            core.model.packed, core.sp, core.x, core.terms, core.actions, core.work, core.obs, core.out, core.obs32,
+            core.torque_limits, OBS_BOUNDS64, OBS_BOX32, core.cfg, self._meas, self._zeros, smoothed, base, period_sums,
+        )  # fmt: skip
+        self.base.count_steps(n, ang_mom, theta)
+        for j in range(5):
+            sums[j] += float(period_sums[j])
+        if n:
+            self._obs = core.obs32[0].copy()
+            env.book_core_step(core.out[0, ek.E_TERMINATED] == 1.0 or core.out[0, ek.E_TRUNCATED] == 1.0)
+        return n, failed, base
+
     def _gate(self) -> float:
         """The residual's authority g in [0, 1] at this millisecond (module docstring)."""
         if self.gate_com_error is None:
@@ -266,31 +418,34 @@ class ResidualControllerWrapper(gym.Wrapper):
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action must be finite (4 residual torques in [-1, 1]), got {action.tolist()}")
         env = self.env  # the bare VisoElasticBalanceEnv (checked at construction)
-        alive = state = snap = fall = 0.0  # the period's sums of the reward terms (rewards.INFO_KEYS)
-        total_reward = 0.0
+        totals = [0.0] * 5  # the period's reward terms (rewards.INFO_KEYS: alive, state, snap, fall), the reward
         gate_sum = gate_peak = 0.0
         steps = 0
-        for _ in range(self.policy_period):
-            base = self.base.act(self._obs, self._first)
+        start, pending_base = 0, None
+        obs, terminated, truncated = self._obs, False, False
+        compiled = self._compiled_period(action, totals)
+        if compiled is not None:  # steps milliseconds ran compiled, at gate 1 (no gate)
+            steps, failed, base = compiled
+            gate_sum, gate_peak = float(steps), (1.0 if steps else 0.0)
+            if steps:
+                obs, terminated, truncated = self._obs, *env.core.step_outcome(0)[2:]
+            if failed:  # millisecond `steps` failed in the base's QP: finished below, as act() would
+                start, pending_base = steps, self.base.fail_step(failed)
+            else:
+                start = self.policy_period
+        for _ in range(start, self.policy_period):
+            if pending_base is None:
+                base = self.base.act(self._obs, self._first)
+            else:
+                base, pending_base = pending_base, None
             self._first = False
-            residual = self._smoother.command(action, None, None)
-            gate = self._gate()
+            obs, terminated, truncated, gate = self._finish_millisecond(action, base, totals)
             gate_sum += gate
             gate_peak = max(gate_peak, gate)
             steps += 1
-            # a failed base controller returns all-NaN, which the env takes as its give-up signal; a
-            # closed gate gives the base's torques themselves (already in [-1, 1]; no arithmetic on them)
-            total = base if gate == 0.0 else residual_torques(base, gate * self.residual_scale, residual)
-            obs, reward, terminated, truncated = env.step_quiet(total)
-            self._obs = obs
-            total_reward += reward
-            r_alive, r_state, r_snap, r_fall = env.last_reward_terms()
-            alive += r_alive
-            state += r_state
-            snap += r_snap
-            fall += r_fall
             if terminated or truncated:
                 break
+        alive, state, snap, fall, total_reward = totals
         info = env.last_step_info()
         sums = dict(zip(REWARD_INFO_KEYS, (alive, state, snap, fall), strict=True))
         self._gate_max = max(self._gate_max, gate_peak)

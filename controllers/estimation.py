@@ -48,7 +48,7 @@ class Estimate:
 
 
 @kernel
-def _kinematic_estimate(model_params, q, v, f, df, terms, e):
+def kinematic_estimate(model_params, q, v, f, df, terms, e):
     """Model terms at (q, v) (full) into ``terms``; e = (c, c', l, f, f') from them and the measurement.
 
     Returns:
@@ -91,10 +91,23 @@ class KinematicEstimator:
     def reset(self, meas: Measurement) -> None:
         """Nothing to reset: the estimator keeps no state between steps."""
 
+    def kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(model parameters, terms buffer, estimate vector): ``kinematic_estimate``'s other arrays.
+
+        For a caller that runs ``update`` in its own compiled loop (``agents.residual``); it then
+        hands back the angular momentum and base angle with ``record``.
+        """
+        return self.model.packed, self.terms.buffer, self._vector
+
+    def record(self, ang_mom: float, theta: float) -> None:
+        """Set the latest estimate's scalars after an update run by the caller (``kernel_arguments``)."""
+        self._estimate.ang_mom = ang_mom
+        self._estimate.theta = theta
+
     def update(self, meas: Measurement, u: np.ndarray | None = None) -> Estimate:
         """Kinematics at (q, v); forces as measured (``u``, the EKF's input, is not used)."""
         est = self._estimate
-        est.ang_mom, est.theta = _kinematic_estimate(
+        est.ang_mom, est.theta = kinematic_estimate(
             self.model.packed, meas.q, meas.v, meas.f, meas.df, self.terms.buffer, self._vector
         )
         return est

@@ -140,9 +140,29 @@ class TsidAdm:
         run_control_step(self._step, self._python_qp, est, meas)
         return self._tau.copy()
 
+    def kernel_arguments(self) -> tuple[np.ndarray, ...] | None:
+        """The arrays ``ck.tsid_adm_step`` takes after (stage, terms, estimate, q, v, f), or None.
+
+        The parameters and state, then the force QP's and the whole-body QP's workspaces: for a
+        caller that runs whole control steps in its own compiled loop (``agents.residual``), as
+        ``compute`` would with ``STAGE_ALL``; the torques are then at ``ck.TA_SIZE + ck.TAS_TAU``
+        of the first array. None on the "osqp" backend, whose force QP is solved in Python.
+        """
+        if self._python_qp is not None:
+            return None
+        return (self._params, *self._fd_ws, *self._qp_ws)
+
+    def raise_failure(self, failed: int) -> None:
+        """Raise the ``ControllerFailure`` of a step whose ``ck.tsid_adm_step`` returned ``failed`` != 0.
+
+        ``failed`` names the QP: 1 the force QP, 2 the whole-body QP.
+        """
+        (self._forces.qp, self._qp)[failed - 1].check()
+        raise RuntimeError(f"tsid_adm_step reported QP {failed} failed, but its status is OK")
+
     def _step(self, stage: int, est, meas: Measurement) -> None:
         failed = ck.tsid_adm_step(
             stage, est.terms.buffer, est.vector, meas.q, meas.v, meas.f, self._params, *self._fd_ws, *self._qp_ws
         )
-        if failed:  # the QP that failed: 1 the force QP, 2 the whole-body QP
-            (self._forces.qp, self._qp)[failed - 1].check()
+        if failed:
+            self.raise_failure(failed)

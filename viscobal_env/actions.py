@@ -150,6 +150,14 @@ class ActionMap:
         """Start an episode: static torques tau_0, reset posture q_0 and diag(M0) of the joints."""
         reset_action_state(self._state, tau0, q_joints, inertia_diag)
 
+    def kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(parameters, state, output buffer) of ``action_command``.
+
+        For a caller that runs ``command`` in its own compiled loop (``agents.residual``): the same
+        state as ``command``'s, advanced alike.
+        """
+        return self.packed, self._state, self._out
+
     def command(self, action: np.ndarray, q_joints: np.ndarray | None, v_joints: np.ndarray | None) -> np.ndarray:
         """This 1 ms step's command in limit units (u / limits), from the held (finite) ``action``.
 

@@ -242,6 +242,23 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
             self._ended = True
         return outcome
 
+    @property
+    def episode_running(self) -> bool:
+        """True between a successful reset and the step that ends the episode."""
+        return not self._ended
+
+    def book_core_step(self, ended: bool) -> None:
+        """Record env steps a caller ran on ``core`` itself (robot 0, ``env_kernels.env_robot_step``).
+
+        What ``step_quiet`` records after its own: the episode was stepped, and it is over if
+        ``ended`` (its last step terminated or truncated it). For a wrapper that runs whole
+        periods of its inner loop in one compiled call (``agents.residual``); the caller must
+        have checked ``episode_running`` and must not render.
+        """
+        self._last_step = "step"
+        if ended:
+            self._ended = True
+
     def last_step_info(self) -> dict[str, Any]:
         """The info of the last ``step_quiet`` (or ``step``) of this episode, as ``step`` returns it."""
         if self._check_stepped() == "give-up":

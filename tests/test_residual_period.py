@@ -1,0 +1,106 @@
+"""The residual env's compiled period (``agents.residual.residual_period``) against its Python loop.
+
+Both run the same episodes (same seeds, same random residuals) and must give the same
+observations, rewards, flags and infos, bit for bit: falls, time-outs, pushes, joint friction,
+an unfiltered residual, a base QP that fails, and the cases the compiled period leaves to the
+loop (noisy episodes, a gate).
+"""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import viscobal_env
+from agents import residual as residual_module
+from controllers import kernels as ck
+
+
+def _same(a, b, where) -> None:
+    """The same structure, types and bits (NaN equal to NaN)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), (where, a.keys() ^ b.keys())
+        for key in a:
+            _same(a[key], b[key], (*where, key))
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, (*where, i))
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), (where, a, b)
+    elif isinstance(a, float) and a != a:
+        assert b != b, where
+    else:
+        assert type(a) is type(b) and a == b, (where, a, b)
+
+
+def _episodes(kwargs, seed, steps, *, python_loop, corrupt_at=None) -> list:
+    """Every reset and step record of ``steps`` random residual steps (resetting after each end)."""
+    env = gym.make(viscobal_env.RESIDUAL_ENV_ID, **kwargs)
+    wrapper = env.unwrapped.inner
+    if python_loop:
+        wrapper._compiled_period = lambda action, sums: None
+    rng = np.random.default_rng(seed)
+    records = [env.reset(seed=seed)]
+    for t in range(steps):
+        if t == corrupt_at:  # an indefinite whole-body Hessian: TSID-Adm's QP fails at the next millisecond
+            params = wrapper.base._controllers[0]._params
+            params[ck.TA_H_REG : ck.TA_H_REG + 15] = -1e3
+        result = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        records.append(result)
+        if result[2] or result[3]:
+            if corrupt_at is not None:
+                break
+            records.append(env.reset())
+    return records
+
+
+@pytest.fixture
+def compiled_calls(monkeypatch):
+    """How many times the compiled period ran (it must, where it applies: not a vacuous comparison)."""
+    calls = [0]
+    kernel = residual_module.residual_period
+
+    def counting(*args):
+        calls[0] += 1
+        return kernel(*args)
+
+    monkeypatch.setattr(residual_module, "residual_period", counting)
+    return calls
+
+
+@pytest.mark.parametrize(
+    "kwargs, compiled",
+    [
+        # falls (a 20 % residual), pushes, joint friction, episodes on a new ground each time
+        (dict(noise_probability=0.0, coulomb_probability=0.5, push_probability=0.5, residual_scale=0.2), True),
+        # stiff ground, the full residual, no filter, 1 s episodes: falls, envelope exits and time-outs
+        (dict(stiffness_range=[1.0, 1.0], residual_scale=1.0, smoothing_hz=None, episode_duration=1.0), True),
+        # noisy episodes (the EKF base) and a gate: the Python loop in both runs
+        (dict(noise_probability=1.0, residual_scale=0.3, push_probability=0.5), False),
+        (dict(gate_com_error=(0.001, 0.002), residual_scale=0.2), False),
+    ],
+)
+def test_the_compiled_period_is_the_python_loop_bit_for_bit(kwargs, compiled, compiled_calls):
+    fast = _episodes(kwargs, 3, 250, python_loop=False)
+    assert (compiled_calls[0] > 100) is compiled and (compiled_calls[0] == 0) is not compiled, compiled_calls
+    slow = _episodes(kwargs, 3, 250, python_loop=True)
+    assert len(fast) == len(slow)
+    for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
+        _same(a, b, (k,))
+    ends = [r for r in fast if len(r) == 5 and (r[2] or r[3])]
+    assert len(ends) >= 3  # the window covers episode ends and the resets after them
+
+
+def test_a_failing_base_qp_in_a_compiled_period_ends_the_episode_as_the_python_loop_does(compiled_calls):
+    kwargs = dict(stiffness_range=[0.1, 0.1], noise_probability=0.0)
+    fast = _episodes(kwargs, 5, 20, python_loop=False, corrupt_at=7)
+    slow = _episodes(kwargs, 5, 20, python_loop=True, corrupt_at=7)
+    for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
+        _same(a, b, (k,))
+    obs, reward, terminated, truncated, info = fast[-1]
+    assert len(fast) == 9 and terminated and reward == -100.0 and info["episode_steps"] == 70
+    assert info["termination_reason"].startswith(
+        "controller-failed: base controller tsid-adm failed at t = 0.070 s: QP solve failed with status "
+        "'not positive definite'"
+    )
+    assert compiled_calls[0] == 7  # periods 0-6 compiled (after the first millisecond), the 8th failed in it
