@@ -33,8 +33,12 @@ def _same(a, b, where) -> None:
         assert type(a) is type(b) and a == b, (where, a, b)
 
 
-def _episodes(kwargs, seed, steps, *, python_loop, corrupt_at=None) -> list:
-    """Every reset and step record of ``steps`` random residual steps (resetting after each end)."""
+def _episodes(kwargs, seed, steps, *, python_loop, corrupt_at=None, corrupt=(slice(0, 15), -1e3)) -> list:
+    """Every reset and step record of ``steps`` random residual steps (resetting after each end).
+
+    With ``corrupt_at``, TSID-Adm's whole-body QP regularisation entries ``corrupt[0]`` are set
+    to ``corrupt[1]`` before that step, and the run stops at its episode's end.
+    """
     env = gym.make(viscobal_env.RESIDUAL_ENV_ID, **kwargs)
     wrapper = env.unwrapped.inner
     if python_loop:
@@ -42,9 +46,9 @@ def _episodes(kwargs, seed, steps, *, python_loop, corrupt_at=None) -> list:
     rng = np.random.default_rng(seed)
     records = [env.reset(seed=seed)]
     for t in range(steps):
-        if t == corrupt_at:  # an indefinite whole-body Hessian: TSID-Adm's QP fails at the next millisecond
-            params = wrapper.base._controllers[0]._params
-            params[ck.TA_H_REG : ck.TA_H_REG + 15] = -1e3
+        if t == corrupt_at:  # a Hessian that is, or may become, indefinite: TSID-Adm's QP fails
+            entries, value = corrupt
+            wrapper.base._controllers[0]._params[ck.TA_H_REG :][entries] = value
         result = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
         records.append(result)
         if result[2] or result[3]:
@@ -104,3 +108,16 @@ def test_a_failing_base_qp_in_a_compiled_period_ends_the_episode_as_the_python_l
         "'not positive definite'"
     )
     assert compiled_calls[0] == 7  # periods 0-6 compiled (after the first millisecond), the 8th failed in it
+
+
+def test_a_base_qp_failing_in_the_middle_of_a_compiled_period_ends_it_as_the_python_loop_does(compiled_calls):
+    """A slightly negative regularisation of one joint acceleration: the QP fails once the state makes H indefinite."""
+    kwargs = dict(stiffness_range=[0.1, 0.1], noise_probability=0.0, residual_scale=0.3)
+    corrupt = (slice(3, 4), -1e-4)
+    fast = _episodes(kwargs, 0, 200, python_loop=False, corrupt_at=3, corrupt=corrupt)
+    slow = _episodes(kwargs, 0, 200, python_loop=True, corrupt_at=3, corrupt=corrupt)
+    for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
+        _same(a, b, (k,))
+    info = fast[-1][4]
+    assert info["termination_reason"].startswith("controller-failed: base controller tsid-adm failed at t = ")
+    assert info["episode_steps"] % 10 == 4 and compiled_calls[0] >= 20  # failed at the 5th millisecond of a period
