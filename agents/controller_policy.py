@@ -36,19 +36,18 @@ from viscobal_env.layout import OBS_SIZE, OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.model import BipedModel
 from viscobal_env.sensors import Measurement
 
-_INV_LIMITS = 1.0 / TORQUE_LIMITS
+#: The torque limits' reciprocals: a controller's action is clip(tau * INV_LIMITS, -1, 1) (``unit_action``).
+INV_LIMITS = 1.0 / TORQUE_LIMITS
 _GIVE_UP = np.full(4, np.nan, dtype=np.float32)  # the env's "cannot act" action (handed out as copies)
 
 
 _S = OBSERVATION_STRUCTURE
-# q = (base y, base z, cos theta, sin theta, joints): where each entry comes from in the observation
-_Q_FROM_OBS = np.r_[
-    np.arange(_S["base_pose"].start, _S["base_pose"].start + 2),
-    np.arange(2),
-    np.arange(_S["joint_pos"].start, _S["joint_pos"].stop),
-]
-_THETA = _S["base_pose"].start + 2
-_V = np.r_[np.arange(_S["base_vel"].start, _S["base_vel"].stop), np.arange(_S["joint_vel"].start, _S["joint_vel"].stop)]
+# where each measured quantity starts in the observation (base pose: y, z, theta)
+_POSE, _JOINT_POS = _S["base_pose"].start, _S["joint_pos"].start
+_BASE_VEL, _JOINT_VEL = _S["base_vel"].start, _S["joint_vel"].start
+_FORCES, _RATES = _S["contact_forces"].start, _S["contact_force_rates"].start
+#: The entries of ``measurement_vector``'s output: q (8), v (7), f (4), df (4).
+MEASUREMENT_SIZE = 23
 
 
 @kernel(inline="always")
@@ -72,15 +71,47 @@ def unit_action(tau, inv_limits):
     return out
 
 
+@kernel
+def measurement_vector(obs, out):
+    """A measurement's arrays from one observation (float32 or float64), into ``out`` (``MEASUREMENT_SIZE``).
+
+    out = (q, v, f, df): q = (base y, base z, cos theta, sin theta, the 4 joints) [m, -, rad, m]
+    with theta widened to float64 first, v = (the base velocity in its frame, the 4 joint
+    velocities), f the contact forces [N] and df their rates [N/s], as the observation holds
+    them (``viscobal_env.layout``). numba's ``math.cos``/``math.sin`` are Python's, bit for bit
+    (``tests/test_residual_period.py``). Returns False, and writes nothing, for an infinite base
+    angle (whose cosine Python's ``math`` refuses).
+    """
+    theta = np.float64(obs[_POSE + 2])
+    if np.isinf(theta):
+        return False
+    out[0] = np.float64(obs[_POSE])
+    out[1] = np.float64(obs[_POSE + 1])
+    out[2] = math.cos(theta)
+    out[3] = math.sin(theta)
+    for j in range(4):
+        out[4 + j] = np.float64(obs[_JOINT_POS + j])
+        out[11 + j] = np.float64(obs[_JOINT_VEL + j])
+        out[15 + j] = np.float64(obs[_FORCES + j])
+        out[19 + j] = np.float64(obs[_RATES + j])
+    for j in range(3):
+        out[8 + j] = np.float64(obs[_BASE_VEL + j])
+    return True
+
+
 def measurement_from_observation(obs: np.ndarray, t: float) -> Measurement:
-    """Rebuild the controller's ``Measurement`` from one observation vector."""
+    """Rebuild the controller's ``Measurement`` from one observation vector, shape (23,).
+
+    Its q, v, f and df are views of one fresh array (``measurement_vector``), shared with
+    nothing else. Raises ``ValueError`` for another shape or an infinite base angle.
+    """
     obs = np.asarray(obs, dtype=np.float64)
-    q = obs[_Q_FROM_OBS]
-    theta = obs[_THETA]
-    q[2], q[3] = math.cos(theta), math.sin(theta)
-    return Measurement(
-        t=t, q=q, v=obs[_V], f=obs[_S["contact_forces"]].copy(), df=obs[_S["contact_force_rates"]].copy()
-    )
+    if obs.shape != (OBS_SIZE,):
+        raise ValueError(f"observation must have shape ({OBS_SIZE},), got {obs.shape}")
+    m = np.empty(MEASUREMENT_SIZE)
+    if not measurement_vector(obs, m):
+        raise ValueError(f"observation[{_POSE + 2}] (the base angle [rad]) must not be infinite, got {obs[_POSE + 2]}")
+    return Measurement(t=t, q=m[0:8], v=m[8:15], f=m[15:19], df=m[19:23])
 
 
 def alpha_from_observation(obs: np.ndarray) -> float:
@@ -269,8 +300,12 @@ class ControllerPolicy:
         try:
             self._controllers[0].raise_failure(failed)
         except ControllerFailure as exc:
-            self.failures[0] = f"{self.controller} failed at t = {t:.3f} s: {exc}"
+            self._record_failure(0, t, exc)
         return _GIVE_UP.copy()
+
+    def _record_failure(self, i: int, t: float, exc: ControllerFailure) -> None:
+        """Sub-env i's controller failed at time ``t`` [s]: ``failures[i]`` says so until its next episode."""
+        self.failures[i] = f"{self.controller} failed at t = {t:.3f} s: {exc}"
 
     def _serve(self, n: int) -> None:
         """Forget every sub-env and serve ``n`` new ones (each starts at its first observation)."""
@@ -287,7 +322,7 @@ class ControllerPolicy:
             elif self.failures[i] is not None:
                 return _GIVE_UP.copy()
             t = self._steps[i] * CONTROL_PERIOD
-            return unit_action(self.torques(i, obs), _INV_LIMITS)
+            return unit_action(self.torques(i, obs), INV_LIMITS)
         except ControllerFailure as exc:
-            self.failures[i] = f"{self.controller} failed at t = {t:.3f} s: {exc}"
+            self._record_failure(i, t, exc)
             return _GIVE_UP.copy()

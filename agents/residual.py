@@ -80,13 +80,19 @@ minus the fall penalty. Nothing is raised, so a training run survives it.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from agents.controller_policy import ControllerPolicy, clip_unit, unit_action
+from agents.controller_policy import (
+    INV_LIMITS,
+    MEASUREMENT_SIZE,
+    ControllerPolicy,
+    clip_unit,
+    measurement_vector,
+    unit_action,
+)
 from agents.fall_predictor import FallPredictor, frame
 from controllers import kernels as ck
 from controllers.estimation import kinematic_estimate
@@ -97,7 +103,6 @@ from viscobal_env.config import CONTROL_PERIOD
 from viscobal_env.env_core import OBS_BOUNDS64, OBS_BOX32
 from viscobal_env.errors import ConfigError
 from viscobal_env.jit import kernel
-from viscobal_env.layout import OBSERVATION_STRUCTURE, TORQUE_LIMITS
 from viscobal_env.rewards import INFO_KEYS as REWARD_INFO_KEYS
 from viscobal_env.validation import integer, is_real, mapping, real_range
 
@@ -129,33 +134,9 @@ def residual_torques(base, authority, residual):
 
 #: Where the torques are in TSID-Adm's parameter-and-state array (``TsidAdm.kernel_arguments``).
 _TSID_ADM_TAU = ck.TA_SIZE + ck.TAS_TAU
-_INV_LIMITS = 1.0 / TORQUE_LIMITS  # as ControllerPolicy's: action = clip(tau * _INV_LIMITS, -1, 1)
-#: Where each measured quantity starts in the observation (base pose: y, z, theta).
-_POSE, _JOINT_POS = OBSERVATION_STRUCTURE["base_pose"].start, OBSERVATION_STRUCTURE["joint_pos"].start
-_BASE_VEL, _JOINT_VEL = OBSERVATION_STRUCTURE["base_vel"].start, OBSERVATION_STRUCTURE["joint_vel"].start
-_FORCES, _RATES = OBSERVATION_STRUCTURE["contact_forces"].start, OBSERVATION_STRUCTURE["contact_force_rates"].start
-
-
-@kernel
-def _measurement(obs32, meas):
-    """``measurement_from_observation``'s (q, v, f, df) from a float32 observation, into ``meas`` (23,).
-
-    q = (y, z, cos theta, sin theta, joints) with theta widened to float64 first, then v (base
-    velocity, joint velocities), f and df: the same values as the NumPy indexing (``math.cos`` /
-    ``math.sin`` of numba and of Python give the same bits; checked on 700,000 angles).
-    """
-    meas[0] = np.float64(obs32[_POSE])
-    meas[1] = np.float64(obs32[_POSE + 1])
-    theta = np.float64(obs32[_POSE + 2])
-    meas[2] = math.cos(theta)
-    meas[3] = math.sin(theta)
-    for j in range(4):
-        meas[4 + j] = np.float64(obs32[_JOINT_POS + j])
-        meas[11 + j] = np.float64(obs32[_JOINT_VEL + j])
-        meas[15 + j] = np.float64(obs32[_FORCES + j])
-        meas[19 + j] = np.float64(obs32[_RATES + j])
-    for j in range(3):
-        meas[8 + j] = np.float64(obs32[_BASE_VEL + j])
+#: ``residual_period``'s "failed" code for an observation ``measurement_vector`` refuses (the Python
+#: loop then runs that millisecond, and raises as ``measurement_from_observation`` does).
+MEASUREMENT_REFUSED = -1
 
 
 @kernel
@@ -169,22 +150,24 @@ def residual_period(
 
     Per millisecond, what the wrapper's Python loop does through ``ControllerPolicy.act`` and
     ``step_quiet``: the measurement from robot 0's float32 observation ``obs32[0]``
-    (``_measurement``), ``kinematic_estimate``, ``ck.tsid_adm_step`` (STAGE_ALL), the base
+    (``measurement_vector``), ``kinematic_estimate``, ``ck.tsid_adm_step`` (STAGE_ALL), the base
     action ``unit_action`` into ``base``, the residual's filter ``action_command`` into
     ``smoothed``, ``residual_torques`` with ``authority`` (the residual scale: no gate) into
     ``actions[0]``, and ``env_robot_step`` on row 0 of the env's arrays; ``sums`` (5,) gets the
     reward terms (alive, state, snap, fall) and the reward added. It stops after a millisecond
-    that ends the episode, or before the base action of one whose QP failed.
+    that ends the episode, before the base action of one whose QP failed, or before anything of
+    one whose observation ``measurement_vector`` refuses.
 
     Returns:
-        (milliseconds completed, the failed QP (0: none; else the failing millisecond's
-        ``tsid_adm_step`` ran but nothing after it), the last estimate's angular momentum and
-        base angle).
+        (milliseconds completed, the failed QP (0: none; 1 or 2: the failing millisecond's
+        ``tsid_adm_step`` ran but nothing after it; ``MEASUREMENT_REFUSED``: nothing of it ran),
+        the last estimate's angular momentum and base angle).
     """
     ang_mom = 0.0
     theta = 0.0
     for k in range(n_ms):
-        _measurement(obs32[0], meas)
+        if not measurement_vector(obs32[0], meas):
+            return k, MEASUREMENT_REFUSED, ang_mom, theta
         q = meas[0:8]
         v = meas[8:15]
         f = meas[15:19]
@@ -194,7 +177,7 @@ def residual_period(
         )
         if failed:
             return k, failed, ang_mom, theta
-        base[:] = unit_action(ctrl_params[_TSID_ADM_TAU : _TSID_ADM_TAU + 4], _INV_LIMITS)
+        base[:] = unit_action(ctrl_params[_TSID_ADM_TAU : _TSID_ADM_TAU + 4], INV_LIMITS)
         action_command(smoother_params, smoother_state, residual, zeros, zeros, smoothed)
         actions[0, :] = residual_torques(base, authority, smoothed)
         ek.env_robot_step(
@@ -284,7 +267,7 @@ class ResidualControllerWrapper(gym.Wrapper):
         else:
             self._smoother = ActionMap("torque", smoothing="lowpass", smoothing_hz=smoothing_hz, dt=CONTROL_PERIOD)
         self.smoothing_hz = smoothing_hz
-        self._meas = np.empty(23)  # residual_period's measurement buffer: (q, v, f, df)
+        self._meas = np.empty(MEASUREMENT_SIZE)  # residual_period's measurement buffer: (q, v, f, df)
         self._zeros = np.zeros(4)  # the joint states the residual's filter does not read
         self.gate_com_error = None if gate_com_error is None else _check_gate(gate_com_error)
         self.gate_predictor = gate_predictor
@@ -357,14 +340,15 @@ class ResidualControllerWrapper(gym.Wrapper):
         sums[4] += reward
         return obs, terminated, truncated, gate
 
-    def _compiled_period(self, action: np.ndarray, sums: list[float]) -> tuple[int, int, np.ndarray] | None:
+    def _compiled_period(self, action: np.ndarray, sums: list[float]) -> tuple | None:
         """The period as one compiled call (``residual_period``, module docstring), when it applies.
 
         None (nothing ran) unless: no gate, the episode's first millisecond done, a noiseless
         episode under way, no human rendering, and a base that ``ControllerPolicy.compiled_steps``
-        serves. Else (milliseconds completed, the failed QP or 0, the last completed
-        millisecond's base action), with ``sums`` added to and the base, the filter and the env
-        booked as the Python loop books them (a failed millisecond is left to the caller).
+        serves. Else (milliseconds completed, ``residual_period``'s failed code, the last completed
+        millisecond's base action, terminated, truncated), with ``sums`` added to and the base, the
+        filter and the env booked as the Python loop books them (a failed millisecond is left to
+        the caller).
         """
         env = self.env
         if self.gate_com_error is not None or self._first or not env.episode_running or env.render_mode == "human":
@@ -388,10 +372,12 @@ class ResidualControllerWrapper(gym.Wrapper):
         self.base.count_steps(n, ang_mom, theta)
         for j in range(5):
             sums[j] += float(period_sums[j])
+        terminated = truncated = False
         if n:
             self._obs = core.obs32[0].copy()
-            env.book_core_step(core.out[0, ek.E_TERMINATED] == 1.0 or core.out[0, ek.E_TRUNCATED] == 1.0)
-        return n, failed, base
+            terminated, truncated = bool(core.out[0, ek.E_TERMINATED] == 1.0), bool(core.out[0, ek.E_TRUNCATED] == 1.0)
+            env.book_core_step(terminated or truncated)
+        return n, failed, base, terminated, truncated
 
     def _gate(self) -> float:
         """The residual's authority g in [0, 1] at this millisecond (module docstring)."""
@@ -425,11 +411,13 @@ class ResidualControllerWrapper(gym.Wrapper):
         obs, terminated, truncated = self._obs, False, False
         compiled = self._compiled_period(action, totals)
         if compiled is not None:  # steps milliseconds ran compiled, at gate 1 (no gate)
-            steps, failed, base = compiled
+            steps, failed, base, terminated, truncated = compiled
             gate_sum, gate_peak = float(steps), (1.0 if steps else 0.0)
             if steps:
-                obs, terminated, truncated = self._obs, *env.core.step_outcome(0)[2:]
-            if failed:  # millisecond `steps` failed in the base's QP: finished below, as act() would
+                obs = self._obs
+            if failed == MEASUREMENT_REFUSED:  # millisecond `steps` is run below from its start
+                start = steps
+            elif failed:  # millisecond `steps` failed in the base's QP: finished below, as act() would
                 start, pending_base = steps, self.base.fail_step(failed)
             else:
                 start = self.policy_period

@@ -666,13 +666,13 @@ def test_the_residual_base_estimates_through_the_ekf_in_noisy_episodes_only():
 
 def test_the_compiled_unit_action_is_numpys_to_the_bit():
     """The policies' 1 kHz torques-to-action: np.clip(tau / limits, -1, 1) as float32 (NaN stays NaN)."""
-    from agents.controller_policy import _INV_LIMITS, unit_action
+    from agents.controller_policy import INV_LIMITS, unit_action
 
     rng = np.random.default_rng(0)
     edges = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 300.0, -1500.0, np.nextafter(300.0, 1e3), -1e300, 5e-324])
     for tau in [*rng.normal(scale=600.0, size=(500, 4)), *(edges[i : i + 4] for i in range(7))]:
-        expected = np.clip(tau * _INV_LIMITS, -1.0, 1.0).astype(np.float32)
-        got = unit_action(tau, _INV_LIMITS)
+        expected = np.clip(tau * INV_LIMITS, -1.0, 1.0).astype(np.float32)
+        got = unit_action(tau, INV_LIMITS)
         assert got.dtype == np.float32 and got.tobytes() == expected.tobytes(), tau
 
 

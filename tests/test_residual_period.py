@@ -9,28 +9,11 @@ loop (noisy episodes, a gate).
 import gymnasium as gym
 import numpy as np
 import pytest
+from bit_identity import assert_identical
 
 import viscobal_env
 from agents import residual as residual_module
 from controllers import kernels as ck
-
-
-def _same(a, b, where) -> None:
-    """The same structure, types and bits (NaN equal to NaN)."""
-    if isinstance(a, dict):
-        assert a.keys() == b.keys(), (where, a.keys() ^ b.keys())
-        for key in a:
-            _same(a[key], b[key], (*where, key))
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            _same(x, y, (*where, i))
-    elif isinstance(a, np.ndarray):
-        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), (where, a, b)
-    elif isinstance(a, float) and a != a:
-        assert b != b, where
-    else:
-        assert type(a) is type(b) and a == b, (where, a, b)
 
 
 def _episodes(kwargs, seed, steps, *, python_loop, corrupt_at=None, corrupt=(slice(0, 15), -1e3)) -> list:
@@ -90,7 +73,7 @@ def test_the_compiled_period_is_the_python_loop_bit_for_bit(kwargs, compiled, co
     slow = _episodes(kwargs, 3, 250, python_loop=True)
     assert len(fast) == len(slow)
     for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
-        _same(a, b, (k,))
+        assert_identical(a, b, (k,))
     ends = [r for r in fast if len(r) == 5 and (r[2] or r[3])]
     assert len(ends) >= 3  # the window covers episode ends and the resets after them
 
@@ -100,7 +83,7 @@ def test_a_failing_base_qp_in_a_compiled_period_ends_the_episode_as_the_python_l
     fast = _episodes(kwargs, 5, 20, python_loop=False, corrupt_at=7)
     slow = _episodes(kwargs, 5, 20, python_loop=True, corrupt_at=7)
     for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
-        _same(a, b, (k,))
+        assert_identical(a, b, (k,))
     obs, reward, terminated, truncated, info = fast[-1]
     assert len(fast) == 9 and terminated and reward == -100.0 and info["episode_steps"] == 70
     assert info["termination_reason"].startswith(
@@ -117,7 +100,34 @@ def test_a_base_qp_failing_in_the_middle_of_a_compiled_period_ends_it_as_the_pyt
     fast = _episodes(kwargs, 0, 200, python_loop=False, corrupt_at=3, corrupt=corrupt)
     slow = _episodes(kwargs, 0, 200, python_loop=True, corrupt_at=3, corrupt=corrupt)
     for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
-        _same(a, b, (k,))
+        assert_identical(a, b, (k,))
     info = fast[-1][4]
     assert info["termination_reason"].startswith("controller-failed: base controller tsid-adm failed at t = ")
     assert info["episode_steps"] % 10 == 4 and compiled_calls[0] >= 20  # failed at the 5th millisecond of a period
+
+
+def test_the_compiled_measurement_is_numpys_indexing_and_pythons_cos_and_sin(rng):
+    """``measurement_vector`` (both paths' measurement) against NumPy indexing and ``math``, bit for bit."""
+    import math
+
+    from agents.controller_policy import measurement_from_observation
+    from viscobal_env.layout import OBSERVATION_STRUCTURE as S
+
+    angles = np.concatenate([rng.normal(0.0, 10.0 ** rng.uniform(-8, 3, 20_000)), [0.0, -0.0, np.nan, 1e300, 5e-324]])
+    for k, theta in enumerate(angles):
+        obs = rng.normal(0.0, 10.0 ** rng.uniform(-6, 6), 23)
+        obs[S["base_pose"].start + 2] = theta
+        if k % 2 and abs(theta) < 1e38:  # the float32 observation the env returns (where it can hold theta)
+            obs = obs.astype(np.float32)
+        meas = measurement_from_observation(obs, 0.0)
+        o = obs.astype(np.float64)
+        th = o[S["base_pose"].start + 2]
+        expected_q = np.r_[o[S["base_pose"]][:2], math.cos(th), math.sin(th), o[S["joint_pos"]]]
+        expected_v = np.r_[o[S["base_vel"]], o[S["joint_vel"]]]
+        expected = (expected_q, expected_v, o[S["contact_forces"]], o[S["contact_force_rates"]])
+        for got, want in zip((meas.q, meas.v, meas.f, meas.df), expected, strict=True):
+            assert got.dtype == np.float64 and np.array_equal(got.view(np.int64), want.view(np.int64)), (k, got, want)
+    obs = np.zeros(23)
+    obs[S["base_pose"].start + 2] = np.inf
+    with pytest.raises(ValueError, match=r"observation\[6\] \(the base angle \[rad\]\) must not be infinite, got inf"):
+        measurement_from_observation(obs, 0.0)

@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from bit_identity import assert_identical
 from gymnasium.vector import AutoresetMode
 
 import viscobal_env  # noqa: F401  (registers the ids)
@@ -538,26 +539,6 @@ def _threaded_run(threads: int, seeds: list[int], actions: np.ndarray, set_threa
     return records
 
 
-def _assert_identical(a, b, where=()) -> None:
-    """The same structure, types and bits (NaN equal to NaN)."""
-    assert type(a) is type(b), (where, type(a), type(b))
-    if isinstance(a, dict):
-        assert a.keys() == b.keys(), (where, a.keys() ^ b.keys())
-        for key in a:
-            _assert_identical(a[key], b[key], (*where, key))
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            _assert_identical(x, y, (*where, i))
-    elif isinstance(a, np.ndarray) and a.dtype == object:
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            _assert_identical(x, y, (*where, i))
-    elif isinstance(a, np.ndarray):
-        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=True), where
-    else:
-        assert a == b or (a != a and b != b), (where, a, b)
-
-
 def test_threads_step_the_robots_to_the_same_bits_as_one_thread():
     """Robots spread over threads (noise, pushes, falls, time-outs, give-ups, autoresets) match one thread exactly."""
     from viscobal_env import thread_pool
@@ -567,9 +548,9 @@ def test_threads_step_the_robots_to_the_same_bits_as_one_thread():
     one = _threaded_run(1, seeds, actions)
     ended = sum(int((r[2] | r[3]).sum()) for r in one[1:])
     assert ended >= 8, ended  # the window covers episode ends and resets
-    _assert_identical(_threaded_run(1, seeds, actions, set_threads=3), one)  # robots {0, 3}, {1, 4}, {2}
+    assert_identical(_threaded_run(1, seeds, actions, set_threads=3), one)  # robots {0, 3}, {1, 4}, {2}
     if thread_pool.pool_size() >= 2:
-        _assert_identical(_threaded_run(2, seeds, actions), one)
+        assert_identical(_threaded_run(2, seeds, actions), one)
         assert VisoElasticBalanceVectorEnv(2, threads=2).threads == 2
 
 

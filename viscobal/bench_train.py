@@ -40,9 +40,8 @@ N_ENVS = 8
 def _viscobal_vec_env():
     """8 robots of ``VisoElasticBalance-v0`` on the batched env, seeded 0..7, as ``viscobal train`` runs them."""
     from agents.sb3_vec_env import SB3VecEnv
-    from train.run import auto_env_threads
 
-    venv = SB3VecEnv(N_ENVS, step_info="ends", monitor=True, threads=auto_env_threads(N_ENVS))
+    venv = SB3VecEnv(N_ENVS, step_info="ends", monitor=True, threads=_env_threads())
     venv.seed(0)
     return venv
 
@@ -173,11 +172,16 @@ def bench_ppo_rollouts(runs: int) -> dict:
     return {**lines, "ppo_rollout_step_n8": (times["ppo_rollout_step_n8"], _threads_field())}
 
 
-def _threads_field() -> dict:
-    """The ``env_threads`` field of our lines: the threads the batched env stepped its robots on."""
+def _env_threads() -> int:
+    """The threads our lines' batched env steps its robots on: ``viscobal train``'s default for one run."""
     from train.run import auto_env_threads
 
-    return {"env_threads": auto_env_threads(N_ENVS)}
+    return auto_env_threads(N_ENVS)
+
+
+def _threads_field() -> dict:
+    """The ``env_threads`` field of our lines."""
+    return {"env_threads": _env_threads()}
 
 
 def bench_ppo_learns(runs: int) -> dict:

@@ -48,8 +48,9 @@ with the single env's own dicts (what an adapter to per-robot infos, such as
 
 Threads: with ``threads=k`` (k > 1) the compiled step spreads the robots over k threads of
 numba's pool (``env_kernels.env_batch_step_threaded``): the same bits as on one thread, the
-physics of N robots in about N / k robots' time plus the pool's hand-off
-(``vector_env_step_n32_threaded`` in ``viscobal bench env``). The threads work only inside
+physics at best k times faster, less the pool's hand-off (on the project's 2-vCPU machines two
+threads step 32 robots 1.05-1.47x faster: ``vector_env_step_n32_threaded``'s ``x_one_thread``
+in ``viscobal bench env``). The threads work only inside
 ``step``; between steps they spin a while, then sleep, and waking them costs: threads pay when
 a step holds enough physics (inside SB3's PPO on 2 vCPUs, not for 8 robots of 1 ms; measured in
 docs/performance.md). Give one thread per CPU the process may use, fewer when several training
