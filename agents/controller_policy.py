@@ -267,27 +267,37 @@ class ControllerPolicy:
             self._serve(1)
         return self._act(0, obs, bool(episode_start))
 
-    def compiled_steps(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None:
+    def compiled_steps(self) -> tuple[tuple, tuple[np.ndarray, ...]] | None:
         """The arrays to run sub-env 0's next control steps in a caller's compiled loop, or None.
 
-        (estimator arrays, controller arrays): ``KinematicEstimator.kernel_arguments`` and
-        ``TsidAdm.kernel_arguments``, for ``agents.residual``'s compiled period. Only for one
-        sub-env served, TSID-Adm with the kinematic estimator on the compiled QP, started and not
-        failed; the caller then books the steps with ``count_steps`` (and a failed one with
-        ``fail_step``), so that this policy ends as if ``act`` had run each of them.
+        (estimator arguments, controller arrays): the estimator's ``kernel_arguments`` (model
+        parameters, terms buffer, estimate vector, filter workspace: empty for the kinematic
+        estimator, the momentum EKF's otherwise) followed by the number of control steps served
+        so far (the next step's measurement time is that times ``CONTROL_PERIOD``), and
+        ``TsidAdm.kernel_arguments``; for ``agents.residual``'s compiled period. Only for one
+        sub-env served, TSID-Adm on the compiled QP, started and not failed; the caller then
+        books the steps with ``count_steps`` (and a failed one with ``fail_step``), so that this
+        policy ends as if ``act`` had run each of them.
         """
-        if self.controller != "tsid-adm" or self.estimator != "kinematic" or len(self._controllers) != 1:
+        if self.controller != "tsid-adm" or len(self._controllers) != 1:
             return None
         ctrl = self._controllers[0]
         if ctrl is None or self.failures[0] is not None:
             return None
         arrays = ctrl.kernel_arguments()
-        return None if arrays is None else (ctrl.estimator.kernel_arguments(), arrays)
+        estimator = ctrl.estimator.kernel_arguments()
+        if arrays is None or estimator is None:
+            return None
+        return (*estimator, self._steps[0]), arrays
 
-    def count_steps(self, n: int, ang_mom: float, theta: float) -> None:
-        """Book ``n`` control steps run compiled (``compiled_steps``); the last estimate's scalars."""
+    def count_steps(self, n: int, ang_mom: float, theta: float, estimates: int | None = None) -> None:
+        """Book ``n`` control steps run compiled (``compiled_steps``), the last estimate's scalars.
+
+        ``estimates``: the estimator updates they ran, ``n`` by default; ``n + 1`` when the next
+        step's estimate ran before its QP failed (that step is then booked by ``fail_step``).
+        """
         self._steps[0] += n
-        self._controllers[0].estimator.record(ang_mom, theta)
+        self._controllers[0].estimator.record(n if estimates is None else estimates, ang_mom, theta)
 
     def fail_step(self, failed: int) -> np.ndarray:
         """Book a compiled control step whose QP ``failed`` (1 force, 2 whole-body): the give-up action.

@@ -55,13 +55,15 @@ stiffness only sets TSID-Adm's K_f. A reset and first step on a new ground take 
 (``viscobal bench env``'s ``residual_env_reset``); while every new stiffness re-solved the 21
 Riccati equations they took 21-23 ms alone and 0.2-0.35 s with three trainings on the 2 cores.
 
-**Compiled periods.** In the common case -- no gate, a noiseless episode, TSID-Adm with the
-exact state on the compiled QP, no human rendering -- a step's whole period is ONE compiled call
-(``residual_period``): per millisecond the measurement from the observation, the kinematic
-estimate, ``tsid_adm_step``, the base action, the residual's filter, the combination and the
-env's ``env_robot_step``, the same compiled functions on the same buffers as the Python loop
-below, so the same bits (``tests/test_residual_period.py`` runs both on the same episodes);
-``viscobal bench env``'s ``residual_env_step`` went from 251 to 105 us (docs/performance.md).
+**Compiled periods.** In the common case -- no gate, TSID-Adm on the compiled QP, no human
+rendering -- a step's whole period is ONE compiled call (``residual_period``): per millisecond
+the measurement from the observation, the estimate (the exact state, or the momentum EKF's step in
+a noisy episode), ``tsid_adm_step``, the base action, the residual's filter, the combination and
+the env's ``env_robot_step`` with the env's noise draws, the same compiled functions on the same
+buffers as the Python loop below, so the same bits (``tests/test_residual_period.py`` runs both on
+the same episodes); ``viscobal bench env``'s ``residual_env_step`` went from 251 to 105 us for a
+noiseless episode (docs/performance.md). A noisy episode's draws come from the env's generator
+as the loop draws them: the period's at once, the generator set back if fewer milliseconds ran.
 Any other case, or a failing base controller's millisecond, goes through the loop:
 
 Each millisecond the wrapper gets the base's action from ``ControllerPolicy.act`` and steps the
@@ -95,6 +97,8 @@ from agents.controller_policy import (
 )
 from agents.fall_predictor import FallPredictor, frame
 from controllers import kernels as ck
+from controllers.ekf import STATUS_OK as EKF_OK
+from controllers.ekf import ekf_step
 from controllers.estimation import kinematic_estimate
 from viscobal_env import env_kernels as ek
 from viscobal_env.actions import ActionMap, action_command
@@ -134,44 +138,64 @@ def residual_torques(base, authority, residual):
 
 #: Where the torques are in TSID-Adm's parameter-and-state array (``TsidAdm.kernel_arguments``).
 _TSID_ADM_TAU = ck.TA_SIZE + ck.TAS_TAU
-#: ``residual_period``'s "failed" code for an observation ``measurement_vector`` refuses (the Python
-#: loop then runs that millisecond, and raises as ``measurement_from_observation`` does).
+#: ``residual_period``'s "failed" codes for a millisecond it leaves to the Python loop before
+#: running anything of it: an observation ``measurement_vector`` refuses (the loop then raises as
+#: ``measurement_from_observation`` does) and a momentum-EKF step that fails (``ekf_step``'s status
+#: is not OK; it commits nothing, so the loop's own step of that millisecond fails alike and raises).
 MEASUREMENT_REFUSED = -1
+ESTIMATE_REFUSED = -2
+#: ``residual_period``'s noise draws in a noiseless episode: none.
+_NO_NORMALS = np.zeros((0, ek.NORMALS_SIZE))
 
 
 @kernel
 def residual_period(
-    n_ms, est_model, est_terms, estimate, ctrl_params, fd_mats, fd_vecs, fd_ints, mats, vecs, ints,
-    smoother_params, smoother_state, residual, authority,
-    p, sp, x, terms, actions, work, obs, out, obs32, limits, bounds, box32, cfg,
+    n_ms, est_model, est_terms, estimate, ekf_ws, first_step, ctrl_params, fd_mats, fd_vecs, fd_ints, mats, vecs,
+    ints, smoother_params, smoother_state, residual, authority,
+    p, sp, x, terms, actions, work, obs, out, obs32, limits, bounds, box32, cfg, normals,
     meas, zeros, smoothed, base, sums,
 ):  # fmt: skip
-    """Up to ``n_ms`` milliseconds of the ungated residual env for a noiseless episode, in one call.
+    """Up to ``n_ms`` milliseconds of the ungated residual env, in one call.
 
-    Per millisecond, what the wrapper's Python loop does through ``ControllerPolicy.act`` and
+    Per millisecond k, what the wrapper's Python loop does through ``ControllerPolicy.act`` and
     ``step_quiet``: the measurement from robot 0's float32 observation ``obs32[0]``
-    (``measurement_vector``), ``kinematic_estimate``, ``ck.tsid_adm_step`` (STAGE_ALL), the base
-    action ``unit_action`` into ``base``, the residual's filter ``action_command`` into
-    ``smoothed``, ``residual_torques`` with ``authority`` (the residual scale: no gate) into
-    ``actions[0]``, and ``env_robot_step`` on row 0 of the env's arrays; ``sums`` (5,) gets the
-    reward terms (alive, state, snap, fall) and the reward added. It stops after a millisecond
-    that ends the episode, before the base action of one whose QP failed, or before anything of
-    one whose observation ``measurement_vector`` refuses.
+    (``measurement_vector``); the estimate: ``kinematic_estimate`` if ``ekf_ws`` is empty, else
+    the momentum EKF's ``ekf_step`` on ``ekf_ws`` at t = (``first_step`` + k) ``CONTROL_PERIOD``
+    with u = 0 (TSID-Adm's); ``ck.tsid_adm_step`` (STAGE_ALL), the base action ``unit_action``
+    into ``base``, the residual's filter ``action_command`` into ``smoothed``,
+    ``residual_torques`` with ``authority`` (the residual scale: no gate) into ``actions[0]``,
+    and ``env_robot_step`` on row 0 of the env's arrays, with the noise draws ``normals[k]``
+    (``ek.NORMALS_SIZE``) in the env workspace first if ``normals`` has rows (a noisy episode:
+    the draws the env's ``run`` would make). ``sums`` (5,) gets the reward terms (alive, state,
+    snap, fall) and the reward added. It stops after a millisecond that ends the episode,
+    before the base action of one whose QP failed, or before anything of one whose
+    observation ``measurement_vector`` refuses or whose EKF step fails.
 
     Returns:
-        (milliseconds completed, the failed QP (0: none; 1 or 2: the failing millisecond's
-        ``tsid_adm_step`` ran but nothing after it; ``MEASUREMENT_REFUSED``: nothing of it ran),
-        the last estimate's angular momentum and base angle).
+        (milliseconds completed, the failed step (0: none; 1 or 2: the failing millisecond's
+        ``tsid_adm_step`` ran but nothing after it; ``MEASUREMENT_REFUSED`` or
+        ``ESTIMATE_REFUSED``: nothing of it ran), the last estimate's angular momentum and base
+        angle).
     """
     ang_mom = 0.0
     theta = 0.0
+    filtered = ekf_ws.size > 0
+    noisy = normals.shape[0] > 0
+    no_input = np.zeros(4)  # TSID-Adm gives the EKF no input (u = 0)
     for k in range(n_ms):
         if not measurement_vector(obs32[0], meas):
             return k, MEASUREMENT_REFUSED, ang_mom, theta
         q = meas[0:8]
         v = meas[8:15]
         f = meas[15:19]
-        ang_mom, theta = kinematic_estimate(est_model, q, v, f, meas[19:23], est_terms, estimate)
+        if filtered:
+            t = (first_step + k) * CONTROL_PERIOD  # [s] the measurement's time, as ControllerPolicy.torques
+            status, l_k, theta_k = ekf_step(ekf_ws, est_model, q, v, f, no_input, t, est_terms)
+            if status != EKF_OK:
+                return k, ESTIMATE_REFUSED, ang_mom, theta
+            ang_mom, theta = l_k, theta_k
+        else:
+            ang_mom, theta = kinematic_estimate(est_model, q, v, f, meas[19:23], est_terms, estimate)
         failed = ck.tsid_adm_step(
             ck.STAGE_ALL, est_terms, estimate, q, v, f, ctrl_params, fd_mats, fd_vecs, fd_ints, mats, vecs, ints
         )
@@ -180,6 +204,8 @@ def residual_period(
         base[:] = unit_action(ctrl_params[_TSID_ADM_TAU : _TSID_ADM_TAU + 4], INV_LIMITS)
         action_command(smoother_params, smoother_state, residual, zeros, zeros, smoothed)
         actions[0, :] = residual_torques(base, authority, smoothed)
+        if noisy:
+            work[0, ek.W_NORMALS : ek.W_NORMALS + ek.NORMALS_SIZE] = normals[k]
         ek.env_robot_step(
             p, sp[0], x[0], terms[0], actions[0], work[0], obs[0], out[0], obs32[0], limits, bounds, box32, cfg
         )
@@ -343,33 +369,47 @@ class ResidualControllerWrapper(gym.Wrapper):
     def _compiled_period(self, action: np.ndarray, sums: list[float]) -> tuple | None:
         """The period as one compiled call (``residual_period``, module docstring), when it applies.
 
-        None (nothing ran) unless: no gate, the episode's first millisecond done, a noiseless
-        episode under way, no human rendering, and a base that ``ControllerPolicy.compiled_steps``
-        serves. Else (milliseconds completed, ``residual_period``'s failed code, the last completed
+        None (nothing ran) unless: no gate, the episode's first millisecond done, the episode
+        under way, no human rendering, and a base that ``ControllerPolicy.compiled_steps`` serves.
+        Else (milliseconds completed, ``residual_period``'s failed code, the last completed
         millisecond's base action, terminated, truncated), with ``sums`` added to and the base, the
-        filter and the env booked as the Python loop books them (a failed millisecond is left to
-        the caller).
+        filter, the env and the env's generator booked as the Python loop books them (a failed
+        millisecond is left to the caller).
+
+        A noisy episode's draws: the env's ``run`` draws ``ek.NORMALS_SIZE`` standard normals
+        from the robot's generator before each millisecond; the period's are drawn here at once
+        (the same numbers: NumPy fills an array from the stream in order) and, if fewer
+        milliseconds ran, the generator is set back and advanced by the draws of those only.
         """
         env = self.env
         if self.gate_com_error is not None or self._first or not env.episode_running or env.render_mode == "human":
-            return None
-        core = env.core
-        if core.factors[0].noise:
             return None
         arrays = self.base.compiled_steps()
         if arrays is None:
             return None
         estimator, controller = arrays
+        core = env.core
+        period = self.policy_period
+        rng = core.rngs[0]
+        if core.factors[0].noise:
+            rng_state = rng.bit_generator.state
+            normals = rng.standard_normal((period, ek.NORMALS_SIZE))
+        else:
+            normals = _NO_NORMALS
         smoother, smoother_state, smoothed = self._smoother.kernel_arguments()
         base = np.empty(4, dtype=np.float32)
         period_sums = np.zeros(5)
         n, failed, ang_mom, theta = residual_period(
-            self.policy_period, *estimator, *controller, smoother, smoother_state,
+            period, *estimator, *controller, smoother, smoother_state,
             np.ascontiguousarray(action, dtype=np.float64), 1.0 * self.residual_scale,
             core.model.packed, core.sp, core.x, core.terms, core.actions, core.work, core.obs, core.out, core.obs32,
-            core.torque_limits, OBS_BOUNDS64, OBS_BOX32, core.cfg, self._meas, self._zeros, smoothed, base, period_sums,
+            core.torque_limits, OBS_BOUNDS64, OBS_BOX32, core.cfg, normals, self._meas, self._zeros, smoothed, base,
+            period_sums,
         )  # fmt: skip
-        self.base.count_steps(n, ang_mom, theta)
+        if normals.shape[0] and n < period:
+            rng.bit_generator.state = rng_state
+            rng.standard_normal((n, ek.NORMALS_SIZE))
+        self.base.count_steps(n, ang_mom, theta, n + (failed > 0))  # a failed QP's millisecond estimated first
         for j in range(5):
             sums[j] += float(period_sums[j])
         terminated = truncated = False
@@ -415,7 +455,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             gate_sum, gate_peak = float(steps), (1.0 if steps else 0.0)
             if steps:
                 obs = self._obs
-            if failed == MEASUREMENT_REFUSED:  # millisecond `steps` is run below from its start
+            if failed in (MEASUREMENT_REFUSED, ESTIMATE_REFUSED):  # millisecond `steps` is run below from its start
                 start = steps
             elif failed:  # millisecond `steps` failed in the base's QP: finished below, as act() would
                 start, pending_base = steps, self.base.fail_step(failed)

@@ -571,7 +571,7 @@ def _joseph_13(P, R, K, KT, A, AP, T):
 
 
 @kernel
-def _ekf_step(ws, model_params, q, v, f_meas, u, t, terms):
+def ekf_step(ws, model_params, q, v, f_meas, u, t, terms):
     """One MomentumEKF step on its flat workspace ``ws``: time check, model terms, predict, update.
 
     Decides from t and the previous time whether to predict (``STATUS_BAD_TIME`` if t is
@@ -797,7 +797,7 @@ class MomentumEKF:
             if u.shape != (NU,):
                 raise DimensionError(f"u must have shape (4,) [N/s^2], got shape {u.shape}")
         # the measurement's arrays are float64 (Measurement); others would compile their own variant
-        status, ang_mom, theta = _ekf_step(
+        status, ang_mom, theta = ekf_step(
             self._ws, self.model.packed, meas.q, meas.v, meas.f, u, meas.t, self.terms.buffer
         )
         if status != STATUS_OK:
@@ -807,6 +807,26 @@ class MomentumEKF:
         est.ang_mom = ang_mom
         est.theta = theta
         return est
+
+    def kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(model parameters, terms buffer, estimate vector, workspace): ``ekf_step``'s arrays.
+
+        For a caller that runs ``update`` in its own compiled loop (``agents.residual``), with
+        ``ekf_step(workspace, model parameters, q, v, f, u, t, terms buffer)`` per step; the
+        estimate vector is the workspace's posterior (``latest.vector``). The caller hands back
+        the number of successful steps and the last one's scalars with ``record``. Only while
+        ``update`` may run (reset, not non-finite): None otherwise.
+        """
+        if not self._ready:
+            return None
+        return self.model.packed, self.terms.buffer, self._out, self._ws
+
+    def record(self, updates: int, ang_mom: float, theta: float) -> None:
+        """Book ``updates`` successful steps run by the caller (``kernel_arguments``) and the last one's scalars."""
+        self.steps += updates
+        est = self._estimate
+        est.ang_mom = ang_mom
+        est.theta = theta
 
     def _raise_not_ready(self, meas: Measurement) -> None:
         if not self._is_reset:

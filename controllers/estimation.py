@@ -65,6 +65,10 @@ def kinematic_estimate(model_params, q, v, f, df, terms, e):
     return e[E_L], math.atan2(q[3], q[2])
 
 
+#: The kinematic estimator's filter workspace in ``kernel_arguments``: none.
+_NO_WORKSPACE = np.zeros(0)
+
+
 class KinematicEstimator:
     """Estimates straight from the measurement (no filter), as the noiseless study runs."""
 
@@ -91,16 +95,17 @@ class KinematicEstimator:
     def reset(self, meas: Measurement) -> None:
         """Nothing to reset: the estimator keeps no state between steps."""
 
-    def kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(model parameters, terms buffer, estimate vector): ``kinematic_estimate``'s other arrays.
+    def kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(model parameters, terms buffer, estimate vector, workspace): ``kinematic_estimate``'s arrays.
 
-        For a caller that runs ``update`` in its own compiled loop (``agents.residual``); it then
-        hands back the angular momentum and base angle with ``record``.
+        The contract of ``MomentumEKF.kernel_arguments`` (the workspace is empty: no filter),
+        for a caller that runs ``update`` in its own compiled loop (``agents.residual``); it then
+        hands back the last update's angular momentum and base angle with ``record``.
         """
-        return self.model.packed, self.terms.buffer, self._vector
+        return self.model.packed, self.terms.buffer, self._vector, _NO_WORKSPACE
 
-    def record(self, ang_mom: float, theta: float) -> None:
-        """Set the latest estimate's scalars after an update run by the caller (``kernel_arguments``)."""
+    def record(self, updates: int, ang_mom: float, theta: float) -> None:
+        """Set the latest estimate's scalars after ``updates`` updates run by the caller (``kernel_arguments``)."""
         self._estimate.ang_mom = ang_mom
         self._estimate.theta = theta
 

@@ -2,8 +2,8 @@
 
 Both run the same episodes (same seeds, same random residuals) and must give the same
 observations, rewards, flags and infos, bit for bit: falls, time-outs, pushes, joint friction,
-an unfiltered residual, a base QP that fails, and the cases the compiled period leaves to the
-loop (noisy episodes, a gate).
+an unfiltered residual, noisy episodes (the EKF base, the env's noise draws), a base QP that
+fails, and the case the compiled period leaves to the loop (a gate).
 """
 
 import gymnasium as gym
@@ -62,8 +62,14 @@ def compiled_calls(monkeypatch):
         (dict(noise_probability=0.0, coulomb_probability=0.5, push_probability=0.5, residual_scale=0.2), True),
         # stiff ground, the full residual, no filter, 1 s episodes: falls, envelope exits and time-outs
         (dict(stiffness_range=[1.0, 1.0], residual_scale=1.0, smoothing_hz=None, episode_duration=1.0), True),
-        # noisy episodes (the EKF base) and a gate: the Python loop in both runs
-        (dict(noise_probability=1.0, residual_scale=0.3, push_probability=0.5), False),
+        # noisy episodes: the EKF base, the env's noise draws (falls in mid-period: the generator set back)
+        (dict(noise_probability=1.0, residual_scale=0.3, push_probability=0.5), True),
+        # noisy and noiseless episodes mixed, with joint friction (the study's distribution's kind)
+        (dict(noise_probability=0.5, coulomb_probability=0.5, residual_scale=0.2), True),
+        # the EKF on noiseless episodes, and the exact state on noisy ones
+        (dict(noise_probability=0.0, residual_scale=0.2, base_controller={"estimator": "ekf"}), True),
+        (dict(noise_probability=1.0, residual_scale=0.2, base_controller={"estimator": "kinematic"}), True),
+        # a gate: the Python loop in both runs
         (dict(gate_com_error=(0.001, 0.002), residual_scale=0.2), False),
     ],
 )
@@ -76,6 +82,8 @@ def test_the_compiled_period_is_the_python_loop_bit_for_bit(kwargs, compiled, co
         assert_identical(a, b, (k,))
     ends = [r for r in fast if len(r) == 5 and (r[2] or r[3])]
     assert len(ends) >= 3  # the window covers episode ends and the resets after them
+    if compiled:  # and an episode that ended inside a period, not at its last millisecond
+        assert any(r[4]["episode_steps"] % 10 for r in ends), [r[4]["episode_steps"] for r in ends]
 
 
 def test_a_failing_base_qp_in_a_compiled_period_ends_the_episode_as_the_python_loop_does(compiled_calls):
@@ -104,6 +112,40 @@ def test_a_base_qp_failing_in_the_middle_of_a_compiled_period_ends_it_as_the_pyt
     info = fast[-1][4]
     assert info["termination_reason"].startswith("controller-failed: base controller tsid-adm failed at t = ")
     assert info["episode_steps"] % 10 == 4 and compiled_calls[0] >= 20  # failed at the 5th millisecond of a period
+
+
+def _until_the_ekf_fails(python_loop: bool) -> tuple:
+    """Noisy residual steps until the EKF base fails (a negative process noise from the 4th step on).
+
+    Returns (the step records, the error, the env generator's state after it).
+    """
+    from controllers import ekf
+
+    env = gym.make(viscobal_env.RESIDUAL_ENV_ID, noise_probability=1.0, residual_scale=0.2, stiffness_range=[0.1, 0.1])
+    wrapper = env.unwrapped.inner
+    if python_loop:
+        wrapper._compiled_period = lambda action, sums: None
+    rng = np.random.default_rng(9)
+    records = [env.reset(seed=9)]
+    for t in range(10):
+        if t == 3:  # Q = -1e3 I: the predicted covariance, and S, are no longer positive definite
+            Q = wrapper.base._controllers[0].estimator._ws[ekf._Q : ekf._Q + ekf.NX * ekf.NX].reshape(ekf.NX, ekf.NX)
+            Q[:] = -1e3 * np.eye(ekf.NX)
+        try:
+            records.append(env.step(rng.uniform(-1, 1, 4).astype(np.float32)))
+        except FloatingPointError as exc:
+            return records, str(exc), wrapper.env.core.rngs[0].bit_generator.state
+    raise AssertionError("the EKF did not fail")
+
+
+def test_a_failing_ekf_step_in_a_compiled_period_raises_as_the_python_loop_does(compiled_calls):
+    fast, fast_error, fast_rng = _until_the_ekf_fails(python_loop=False)
+    slow, slow_error, slow_rng = _until_the_ekf_fails(python_loop=True)
+    assert len(fast) == len(slow) == 4 and compiled_calls[0] == 3  # the 4th period's first millisecond failed
+    for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
+        assert_identical(a, b, (k,))
+    assert fast_error == slow_error and "MomentumEKF step 32 (t = 0.03 s)" in fast_error, fast_error
+    assert fast_rng == slow_rng  # the period's noise draws given back: none of its milliseconds was stepped
 
 
 def test_the_compiled_measurement_is_numpys_indexing_and_pythons_cos_and_sin(rng):

@@ -313,6 +313,18 @@ def bench_residual_env_step(runs: int) -> list[float]:
     return _env_step_times(env, lambda obs, start: action, 5 * runs)
 
 
+def bench_residual_env_step_noisy(runs: int) -> list[float]:
+    """``residual_env_step`` with the published sensor noise in every episode: the base estimates with the EKF."""
+    import gymnasium as gym
+    import numpy as np
+
+    import viscobal_env  # noqa: F401
+
+    env = gym.make("VisoElasticBalanceResidual-v0", noise_probability=1.0)
+    action = np.zeros(4, dtype=np.float32)
+    return _env_step_times(env, lambda obs, start: action, 5 * runs)
+
+
 def bench_residual_env_reset(runs: int) -> list[float]:
     """A ``VisoElasticBalanceResidual-v0`` episode start on a newly drawn ground: reset and first step.
 
@@ -393,6 +405,7 @@ SUITES: dict[str, dict[str, Callable[[int], list[float] | tuple | dict]]] = {
         "env_reset": bench_env_reset,
         "env_step_tsid-adm": bench_env_step_tsid_adm,
         "residual_env_step": bench_residual_env_step,
+        "residual_env_step_noisy": bench_residual_env_step_noisy,
         "residual_env_reset": bench_residual_env_reset,
         "env_render_rgb_array": bench_env_render_rgb_array,
         "vector_envs": bench_vector_envs,  # vector_env_step_n32, its threaded variant, sync_vector_env_step_n32

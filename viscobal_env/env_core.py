@@ -263,10 +263,10 @@ class RobotBatch:
         reset_action_state(w[ek.W_ACTION : ek.W_ACTION + ACTION_STATE_SIZE], sim.static_torques(), sim.q[4:], inertia)
         self.factors[i] = f
         if f.noise:
-            rng.standard_normal(out=w[ek.W_NORMALS : ek.W_NORMALS + 11])
+            rng.standard_normal(out=w[ek.W_NORMALS : ek.W_NORMALS + ek.NORMALS_SIZE])
             ek.env_noisy_observation(
                 self.model.packed, x, w[ek.W_NOISE : ek.W_NOISE + ek.NOISE_PARAMS_SIZE],
-                w[ek.W_NORMALS : ek.W_NORMALS + 11], w[ek.W_LOG10_ALPHA], obs,
+                w[ek.W_NORMALS : ek.W_NORMALS + ek.NORMALS_SIZE], w[ek.W_LOG10_ALPHA], obs,
             )  # fmt: skip
         else:
             ek.env_observation(x, w[ek.W_LOG10_ALPHA], obs)
@@ -312,7 +312,7 @@ class RobotBatch:
         work = self.work
         for i in self._noisy_rows:
             if mask[i]:
-                self.rngs[i].standard_normal(out=work[i, ek.W_NORMALS : ek.W_NORMALS + 11])
+                self.rngs[i].standard_normal(out=work[i, ek.W_NORMALS : ek.W_NORMALS + ek.NORMALS_SIZE])
         args = (
             self.model.packed, self.sp, self.x, self.terms, self.actions, mask, work, self.obs, self.out,
             self.obs32, self.torque_limits, OBS_BOUNDS64, OBS_BOX32, self.cfg,

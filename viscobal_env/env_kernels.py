@@ -191,8 +191,9 @@ W_STATE_SUM, W_SNAP_SUM, W_LAST_SNAP = W_TIME + 6, W_TIME + 7, W_TIME + 8
 W_NOISY = W_TIME + 9
 W_NOISE = W_NOISY + 1  # (16,): sigma (11), encoder quantum, force quanta (L y, L z, R y, R z)
 N_SIGMA, N_ENCODER, N_FORCE_QUANTUM, NOISE_PARAMS_SIZE = 0, 11, 12, 16
-W_NORMALS = W_NOISE + NOISE_PARAMS_SIZE  # (11,)
-W_ACTION = W_NORMALS + 11  # (ACTION_STATE_SIZE,)
+NORMALS_SIZE = 11  # standard normals drawn for each step of a noisy episode (one per noisy channel)
+W_NORMALS = W_NOISE + NOISE_PARAMS_SIZE  # (NORMALS_SIZE,)
+W_ACTION = W_NORMALS + NORMALS_SIZE  # (ACTION_STATE_SIZE,)
 W_COMMAND = W_ACTION + ACTION_STATE_SIZE  # (4,)
 ROBOT_WORK_SIZE = W_COMMAND + 4
 
@@ -338,7 +339,7 @@ def env_robot_step(p, sp, x, terms, action, work, obs, out, obs32, limits, bound
     noisy = work[W_NOISY] != 0.0
     if noisy:
         env_noisy_observation(
-            p, x, work[W_NOISE : W_NOISE + NOISE_PARAMS_SIZE], work[W_NORMALS : W_NORMALS + 11],
+            p, x, work[W_NOISE : W_NOISE + NOISE_PARAMS_SIZE], work[W_NORMALS : W_NORMALS + NORMALS_SIZE],
             work[W_LOG10_ALPHA], obs,
         )  # fmt: skip
     inside = True
