@@ -267,14 +267,15 @@ class ControllerPolicy:
             self._serve(1)
         return self._act(0, obs, bool(episode_start))
 
-    def compiled_steps(self) -> tuple[tuple, tuple[np.ndarray, ...]] | None:
+    def compiled_steps(self) -> tuple[tuple, tuple[np.ndarray, ...], np.ndarray] | None:
         """The arrays to run sub-env 0's next control steps in a caller's compiled loop, or None.
 
-        (estimator arguments, controller arrays): the estimator's ``kernel_arguments`` (model
-        parameters, terms buffer, estimate vector, filter workspace: empty for the kinematic
-        estimator, the momentum EKF's otherwise) followed by the number of control steps served
-        so far (the next step's measurement time is that times ``CONTROL_PERIOD``), and
-        ``TsidAdm.kernel_arguments``; for ``agents.residual``'s compiled period. Only for one
+        (estimator arguments, controller arrays, CoM reference): the estimator's
+        ``kernel_arguments`` (model parameters, terms buffer, estimate vector, filter workspace:
+        empty for the kinematic estimator, the momentum EKF's otherwise) followed by the number
+        of control steps served so far (the next step's measurement time is that times
+        ``CONTROL_PERIOD``), ``TsidAdm.kernel_arguments``, and the controller's c* [m] (2,) (what
+        ``com_offset`` subtracts); for ``agents.residual``'s compiled period. Only for one
         sub-env served, TSID-Adm on the compiled QP, started and not failed; the caller then
         books the steps with ``count_steps`` (and a failed one with ``fail_step``), so that this
         policy ends as if ``act`` had run each of them.
@@ -288,7 +289,7 @@ class ControllerPolicy:
         estimator = ctrl.estimator.kernel_arguments()
         if arrays is None or estimator is None:
             return None
-        return (*estimator, self._steps[0]), arrays
+        return (*estimator, self._steps[0]), arrays, ctrl.com_ref
 
     def count_steps(self, n: int, ang_mom: float, theta: float, estimates: int | None = None) -> None:
         """Book ``n`` control steps run compiled (``compiled_steps``), the last estimate's scalars.

@@ -96,10 +96,11 @@ from agents.controller_policy import (
     unit_action,
 )
 from agents.fall_predictor import FallPredictor, frame
+from agents.python_math import REPRODUCES_MATH_HYPOT, python_hypot
 from controllers import kernels as ck
 from controllers.ekf import STATUS_OK as EKF_OK
 from controllers.ekf import ekf_step
-from controllers.estimation import kinematic_estimate
+from controllers.estimation import E_COM, kinematic_estimate
 from viscobal_env import env_kernels as ek
 from viscobal_env.actions import ActionMap, action_command
 from viscobal_env.biped_env import VisoElasticBalanceEnv, as_action
@@ -144,38 +145,63 @@ _TSID_ADM_TAU = ck.TA_SIZE + ck.TAS_TAU
 #: is not OK; it commits nothing, so the loop's own step of that millisecond fails alike and raises).
 MEASUREMENT_REFUSED = -1
 ESTIMATE_REFUSED = -2
+#: ``residual_period``'s gate modes: the residual always acts (no gate), the gate held shut for the
+#: period (a predictor that has not predicted a fall), the CoM-error ramp (``_gate``).
+GATE_NONE, GATE_SHUT, GATE_RAMP = 0, 1, 2
 #: ``residual_period``'s noise draws in a noiseless episode: none.
 _NO_NORMALS = np.zeros((0, ek.NORMALS_SIZE))
 
 
 @kernel
+def residual_gate(gate_mode, estimate, com_ref, e_on, e_full):
+    """``ResidualControllerWrapper._gate`` in a kernel, bit for bit.
+
+    ``gate_mode`` ``GATE_NONE``: 1; ``GATE_SHUT``: 0; ``GATE_RAMP``: clip((|c_hat - c*| - e_on) /
+    (e_full - e_on), 0, 1), with c_hat the estimate vector's CoM and c* ``com_ref`` [m].
+    """
+    if gate_mode == GATE_NONE:
+        return 1.0
+    if gate_mode == GATE_SHUT:
+        return 0.0
+    error = python_hypot(estimate[E_COM] - com_ref[0], estimate[E_COM + 1] - com_ref[1])
+    gate = (error - e_on) / (e_full - e_on)
+    if 0.0 > gate:  # Python's min(max(gate, 0.0), 1.0): the first argument unless the second beats it
+        gate = 0.0
+    if 1.0 < gate:
+        gate = 1.0
+    return gate
+
+
+@kernel
 def residual_period(
     n_ms, est_model, est_terms, estimate, ekf_ws, first_step, ctrl_params, fd_mats, fd_vecs, fd_ints, mats, vecs,
-    ints, smoother_params, smoother_state, residual, authority,
+    ints, com_ref, gate_mode, e_on, e_full, smoother_params, smoother_state, residual, authority,
     p, sp, x, terms, actions, work, obs, out, obs32, limits, bounds, box32, cfg, normals,
     meas, zeros, smoothed, base, sums,
 ):  # fmt: skip
-    """Up to ``n_ms`` milliseconds of the ungated residual env, in one call.
+    """Up to ``n_ms`` milliseconds of the residual env, in one call.
 
-    Per millisecond k, what the wrapper's Python loop does through ``ControllerPolicy.act`` and
-    ``step_quiet``: the measurement from robot 0's float32 observation ``obs32[0]``
-    (``measurement_vector``); the estimate: ``kinematic_estimate`` if ``ekf_ws`` is empty, else
-    the momentum EKF's ``ekf_step`` on ``ekf_ws`` at t = (``first_step`` + k) ``CONTROL_PERIOD``
-    with u = 0 (TSID-Adm's); ``ck.tsid_adm_step`` (STAGE_ALL), the base action ``unit_action``
-    into ``base``, the residual's filter ``action_command`` into ``smoothed``,
-    ``residual_torques`` with ``authority`` (the residual scale: no gate) into ``actions[0]``,
-    and ``env_robot_step`` on row 0 of the env's arrays, with the noise draws ``normals[k]``
+    Per millisecond k, what the wrapper's Python loop does through ``ControllerPolicy.act``,
+    ``_finish_millisecond`` and ``step_quiet``: the measurement from robot 0's float32
+    observation ``obs32[0]`` (``measurement_vector``); the estimate: ``kinematic_estimate`` if
+    ``ekf_ws`` is empty, else the momentum EKF's ``ekf_step`` on ``ekf_ws`` at t = (``first_step``
+    + k) ``CONTROL_PERIOD`` with u = 0 (TSID-Adm's); ``ck.tsid_adm_step`` (STAGE_ALL) and the base
+    action ``unit_action`` into ``base``; the gate g (``residual_gate``: 1 with no gate, 0 held
+    shut, or ``_gate``'s ramp on |c_hat - ``com_ref``| by ``python_hypot``); the residual's
+    filter ``action_command`` into ``smoothed``; the torques into ``actions[0]``: the base's
+    own if g = 0, else ``residual_torques`` with g ``authority`` (the residual scale); and
+    ``env_robot_step`` on row 0 of the env's arrays, with the noise draws ``normals[k]``
     (``ek.NORMALS_SIZE``) in the env workspace first if ``normals`` has rows (a noisy episode:
-    the draws the env's ``run`` would make). ``sums`` (5,) gets the reward terms (alive, state,
-    snap, fall) and the reward added. It stops after a millisecond that ends the episode,
-    before the base action of one whose QP failed, or before anything of one whose
-    observation ``measurement_vector`` refuses or whose EKF step fails.
+    the draws the env's ``run`` would make). ``sums`` (7,) gets the reward terms
+    (alive, state, snap, fall) and the reward added, and the gate's sum and running maximum in
+    ``sums[5]`` and ``sums[6]``. It stops after a millisecond that ends the episode, before the
+    base action of one whose QP failed, before anything of one whose observation
+    ``measurement_vector`` refuses or whose EKF step fails.
 
     Returns:
         (milliseconds completed, the failed step (0: none; 1 or 2: the failing millisecond's
         ``tsid_adm_step`` ran but nothing after it; ``MEASUREMENT_REFUSED`` or
-        ``ESTIMATE_REFUSED``: nothing of it ran), the last estimate's angular momentum and base
-        angle).
+        ``ESTIMATE_REFUSED``: nothing of it ran), the last estimate's angular momentum and base angle).
     """
     ang_mom = 0.0
     theta = 0.0
@@ -202,8 +228,13 @@ def residual_period(
         if failed:
             return k, failed, ang_mom, theta
         base[:] = unit_action(ctrl_params[_TSID_ADM_TAU : _TSID_ADM_TAU + 4], INV_LIMITS)
+        gate = residual_gate(gate_mode, estimate, com_ref, e_on, e_full)
         action_command(smoother_params, smoother_state, residual, zeros, zeros, smoothed)
-        actions[0, :] = residual_torques(base, authority, smoothed)
+        if gate == 0.0:
+            for j in range(4):
+                actions[0, j] = np.float64(base[j])
+        else:
+            actions[0, :] = residual_torques(base, gate * authority, smoothed)
         if noisy:
             work[0, ek.W_NORMALS : ek.W_NORMALS + ek.NORMALS_SIZE] = normals[k]
         ek.env_robot_step(
@@ -212,6 +243,9 @@ def residual_period(
         for j in range(4):
             sums[j] += out[0, ek.E_R_ALIVE + j]
         sums[4] += out[0, ek.E_REWARD]
+        sums[5] += gate
+        if gate > sums[6]:
+            sums[6] = gate
         if out[0, ek.E_TERMINATED] == 1.0 or out[0, ek.E_TRUNCATED] == 1.0:
             return k + 1, 0, ang_mom, theta
     return n_ms, 0, ang_mom, theta
@@ -369,12 +403,14 @@ class ResidualControllerWrapper(gym.Wrapper):
     def _compiled_period(self, action: np.ndarray, sums: list[float]) -> tuple | None:
         """The period as one compiled call (``residual_period``, module docstring), when it applies.
 
-        None (nothing ran) unless: no gate, the episode's first millisecond done, the episode
-        under way, no human rendering, and a base that ``ControllerPolicy.compiled_steps`` serves.
-        Else (milliseconds completed, ``residual_period``'s failed code, the last completed
-        millisecond's base action, terminated, truncated), with ``sums`` added to and the base, the
-        filter, the env and the env's generator booked as the Python loop books them (a failed
-        millisecond is left to the caller).
+        None (nothing ran) unless: the episode's first millisecond done, the episode under way,
+        no human rendering, a base that ``ControllerPolicy.compiled_steps`` serves, and no gate
+        or a gate whose norm this interpreter's ``math.hypot`` gives as ``python_hypot`` does.
+        Else (milliseconds completed, ``residual_period``'s failed code, the base action of the
+        last millisecond it computed one for, terminated, truncated, the gate's sum and maximum
+        over the milliseconds completed), with ``sums`` added to and the base, the filter, the
+        env and the env's generator booked as the Python loop books them (a failed millisecond
+        is left to the caller).
 
         A noisy episode's draws: the env's ``run`` draws ``ek.NORMALS_SIZE`` standard normals
         from the robot's generator before each millisecond; the period's are drawn here at once
@@ -382,12 +418,19 @@ class ResidualControllerWrapper(gym.Wrapper):
         milliseconds ran, the generator is set back and advanced by the draws of those only.
         """
         env = self.env
-        if self.gate_com_error is not None or self._first or not env.episode_running or env.render_mode == "human":
+        if self._first or not env.episode_running or env.render_mode == "human":
             return None
+        if self.gate_com_error is None:
+            gate_mode, (e_on, e_full) = GATE_NONE, (0.0, 1.0)
+        elif not REPRODUCES_MATH_HYPOT:
+            return None
+        else:
+            shut = self._predictor is not None and not (self._decision is not None and self._decision["fall_predicted"])
+            gate_mode, (e_on, e_full) = (GATE_SHUT if shut else GATE_RAMP), self.gate_com_error
         arrays = self.base.compiled_steps()
         if arrays is None:
             return None
-        estimator, controller = arrays
+        estimator, controller, com_ref = arrays
         core = env.core
         period = self.policy_period
         rng = core.rngs[0]
@@ -398,9 +441,9 @@ class ResidualControllerWrapper(gym.Wrapper):
             normals = _NO_NORMALS
         smoother, smoother_state, smoothed = self._smoother.kernel_arguments()
         base = np.empty(4, dtype=np.float32)
-        period_sums = np.zeros(5)
+        period_sums = np.zeros(7)
         n, failed, ang_mom, theta = residual_period(
-            period, *estimator, *controller, smoother, smoother_state,
+            period, *estimator, *controller, com_ref, gate_mode, e_on, e_full, smoother, smoother_state,
             np.ascontiguousarray(action, dtype=np.float64), 1.0 * self.residual_scale,
             core.model.packed, core.sp, core.x, core.terms, core.actions, core.work, core.obs, core.out, core.obs32,
             core.torque_limits, OBS_BOUNDS64, OBS_BOX32, core.cfg, normals, self._meas, self._zeros, smoothed, base,
@@ -417,7 +460,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             self._obs = core.obs32[0].copy()
             terminated, truncated = bool(core.out[0, ek.E_TERMINATED] == 1.0), bool(core.out[0, ek.E_TRUNCATED] == 1.0)
             env.book_core_step(terminated or truncated)
-        return n, failed, base, terminated, truncated
+        return n, failed, base, terminated, truncated, float(period_sums[5]), float(period_sums[6])
 
     def _gate(self) -> float:
         """The residual's authority g in [0, 1] at this millisecond (module docstring)."""
@@ -450,9 +493,8 @@ class ResidualControllerWrapper(gym.Wrapper):
         start, pending_base = 0, None
         obs, terminated, truncated = self._obs, False, False
         compiled = self._compiled_period(action, totals)
-        if compiled is not None:  # steps milliseconds ran compiled, at gate 1 (no gate)
-            steps, failed, base, terminated, truncated = compiled
-            gate_sum, gate_peak = float(steps), (1.0 if steps else 0.0)
+        if compiled is not None:  # steps milliseconds ran compiled
+            steps, failed, base, terminated, truncated, gate_sum, gate_peak = compiled
             if steps:
                 obs = self._obs
             if failed in (MEASUREMENT_REFUSED, ESTIMATE_REFUSED):  # millisecond `steps` is run below from its start

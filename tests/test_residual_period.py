@@ -2,9 +2,12 @@
 
 Both run the same episodes (same seeds, same random residuals) and must give the same
 observations, rewards, flags and infos, bit for bit: falls, time-outs, pushes, joint friction,
-an unfiltered residual, noisy episodes (the EKF base, the env's noise draws), a base QP that
-fails, and the case the compiled period leaves to the loop (a gate).
+an unfiltered residual, noisy episodes (the EKF base, the env's noise draws), gates (on
+Pythons whose ``math.hypot`` ``python_hypot`` reproduces; the loop elsewhere), a base QP that
+fails and an EKF step that fails.
 """
+
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +16,12 @@ from bit_identity import assert_identical
 
 import viscobal_env
 from agents import residual as residual_module
+from agents.python_math import REPRODUCES_MATH_HYPOT, python_hypot
 from controllers import kernels as ck
+
+#: The gated residual's training conditions (agents/trained/residual-ppo-gated): TSID-Adm falls in most.
+HARD = dict(residual_scale=0.2, stiffness_range=[0.1, 1.0], noise_probability=1.0, coulomb_probability=0.5,
+            push_probability=0.3, push_force_range=[20.0, 80.0], episode_duration=2.0)  # fmt: skip
 
 
 def _episodes(kwargs, seed, steps, *, python_loop, corrupt_at=None, corrupt=(slice(0, 15), -1e3)) -> list:
@@ -56,27 +64,31 @@ def compiled_calls(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "kwargs, compiled",
+    "kwargs, compiled, seed",
     [
         # falls (a 20 % residual), pushes, joint friction, episodes on a new ground each time
-        (dict(noise_probability=0.0, coulomb_probability=0.5, push_probability=0.5, residual_scale=0.2), True),
+        (dict(noise_probability=0.0, coulomb_probability=0.5, push_probability=0.5, residual_scale=0.2), True, 3),
         # stiff ground, the full residual, no filter, 1 s episodes: falls, envelope exits and time-outs
-        (dict(stiffness_range=[1.0, 1.0], residual_scale=1.0, smoothing_hz=None, episode_duration=1.0), True),
+        (dict(stiffness_range=[1.0, 1.0], residual_scale=1.0, smoothing_hz=None, episode_duration=1.0), True, 3),
         # noisy episodes: the EKF base, the env's noise draws (falls in mid-period: the generator set back)
-        (dict(noise_probability=1.0, residual_scale=0.3, push_probability=0.5), True),
+        (dict(noise_probability=1.0, residual_scale=0.3, push_probability=0.5), True, 3),
         # noisy and noiseless episodes mixed, with joint friction (the study's distribution's kind)
-        (dict(noise_probability=0.5, coulomb_probability=0.5, residual_scale=0.2), True),
+        (dict(noise_probability=0.5, coulomb_probability=0.5, residual_scale=0.2), True, 3),
         # the EKF on noiseless episodes, and the exact state on noisy ones
-        (dict(noise_probability=0.0, residual_scale=0.2, base_controller={"estimator": "ekf"}), True),
-        (dict(noise_probability=1.0, residual_scale=0.2, base_controller={"estimator": "kinematic"}), True),
-        # a gate: the Python loop in both runs
-        (dict(gate_com_error=(0.001, 0.002), residual_scale=0.2), False),
+        (dict(noise_probability=0.0, residual_scale=0.2, base_controller={"estimator": "ekf"}), True, 3),
+        (dict(noise_probability=1.0, residual_scale=0.2, base_controller={"estimator": "kinematic"}), True, 3),
+        # gates (compiled where python_hypot is this Python's math.hypot): opening on 1-2 mm; on
+        # TSID-Adm's hard conditions at 35-70 mm; and that gate behind the shipped fall predictor
+        # (2 s episodes; seeds whose window holds falls, the gate shut, on its ramp and open)
+        (dict(gate_com_error=(0.001, 0.002), residual_scale=0.2), REPRODUCES_MATH_HYPOT, 3),
+        (dict(HARD, gate_com_error=(0.035, 0.07)), REPRODUCES_MATH_HYPOT, 5),
+        (dict(HARD, gate_com_error=(0.035, 0.07), gate_predictor="tsid-adm-hard"), REPRODUCES_MATH_HYPOT, 10),
     ],
 )
-def test_the_compiled_period_is_the_python_loop_bit_for_bit(kwargs, compiled, compiled_calls):
-    fast = _episodes(kwargs, 3, 250, python_loop=False)
+def test_the_compiled_period_is_the_python_loop_bit_for_bit(kwargs, compiled, seed, compiled_calls):
+    fast = _episodes(kwargs, seed, 600, python_loop=False)
     assert (compiled_calls[0] > 100) is compiled and (compiled_calls[0] == 0) is not compiled, compiled_calls
-    slow = _episodes(kwargs, 3, 250, python_loop=True)
+    slow = _episodes(kwargs, seed, 600, python_loop=True)
     assert len(fast) == len(slow)
     for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
         assert_identical(a, b, (k,))
@@ -84,6 +96,9 @@ def test_the_compiled_period_is_the_python_loop_bit_for_bit(kwargs, compiled, co
     assert len(ends) >= 3  # the window covers episode ends and the resets after them
     if compiled:  # and an episode that ended inside a period, not at its last millisecond
         assert any(r[4]["episode_steps"] % 10 for r in ends), [r[4]["episode_steps"] for r in ends]
+    gates = [r[4]["residual_gate"] for r in fast if len(r) == 5]
+    if "gate_com_error" in kwargs:  # the gate shut, on its ramp and open in the window
+        assert min(gates) == 0.0 and max(gates) == 1.0 and any(0.0 < g < 1.0 for g in gates), gates
 
 
 def test_a_failing_base_qp_in_a_compiled_period_ends_the_episode_as_the_python_loop_does(compiled_calls):
@@ -173,3 +188,32 @@ def test_the_compiled_measurement_is_numpys_indexing_and_pythons_cos_and_sin(rng
     obs[S["base_pose"].start + 2] = np.inf
     with pytest.raises(ValueError, match=r"observation\[6\] \(the base angle \[rad\]\) must not be infinite, got inf"):
         measurement_from_observation(obs, 0.0)
+
+
+def test_python_hypot_is_this_pythons_math_hypot(rng):
+    """Bit for bit on 2M pairs of every magnitude (CoM errors, subnormal, huge), both ways, and the special values."""
+    import math
+
+    if not REPRODUCES_MATH_HYPOT:  # the gate then runs in the Python loop (the parametrized test above checks it)
+        pytest.skip(f"python_hypot reproduces CPython 3.10-3.11's math.hypot, not {sys.version.split()[0]}'s")
+    n = 250_000
+    magnitude = np.abs(rng.normal(0.0, 1.0, n))
+    x = np.concatenate([
+        rng.normal(0.0, 0.05, n),  # CoM errors [m]
+        rng.normal(0.0, 1.0, n) * 10.0 ** rng.uniform(-300.0, 300.0, n),
+        rng.uniform(-2.3e-308, 2.3e-308, n),  # subnormal and near-subnormal
+        rng.normal(0.0, 1.0, n),
+    ])  # fmt: skip
+    y = np.concatenate([
+        rng.normal(0.0, 0.05, n),
+        x[n : 2 * n] * 10.0 ** rng.uniform(-20.0, 0.0, n),
+        x[2 * n : 3 * n] * rng.uniform(-1.0, 1.0, n),
+        magnitude * 10.0 ** rng.uniform(-30.0, 0.0, n),
+    ])  # fmt: skip
+    special = [0.0, -0.0, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, math.inf, -math.inf, math.nan]
+    x, y = (np.concatenate([x, y, np.repeat(special, len(special))]),
+            np.concatenate([y, x, np.tile(special, len(special))]))  # fmt: skip
+    want = np.array(list(map(math.hypot, x.tolist(), y.tolist())))
+    got = np.array([python_hypot(a, b) for a, b in zip(x.tolist(), y.tolist(), strict=True)])
+    differ = (got.view(np.int64) != want.view(np.int64)) & ~(np.isnan(got) & np.isnan(want))
+    assert not differ.any(), [(x[i], y[i], got[i], want[i]) for i in np.flatnonzero(differ)[:5]]
