@@ -2,7 +2,7 @@
 
 The residual env's gate (``agents.residual``) opens on ``math.hypot`` of the base's CoM error.
 Its compiled period must compute the same number, and numba's ``math.hypot`` is the C
-library's, which differs from Python's in the last bit for about 0.5 % of CoM-sized arguments
+library's, which differs from Python's in the last bit for 0.6 % of CoM-sized arguments
 (11,555 of 2,000,000 pairs drawn with a 5 cm spread, measured on CPython 3.11.7). CPython 3.10
 and 3.11 compute ``hypot(x, y)`` (``vector_norm`` in ``Modules/mathmodule.c``) as
 
