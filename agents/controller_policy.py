@@ -7,7 +7,8 @@ returns actions in [-1, 1] (torque / limit, clipped). It is stateful: ``episode_
 its EKF from that observation. One instance must not serve two concurrent evaluations.
 ``deterministic`` is accepted and ignored: the controllers are deterministic.
 
-When a controller fails (``ControllerFailure``, e.g. its QP has no solution), ``predict``
+When a controller fails (``ControllerFailure``: its QP has no solution, or its momentum EKF's
+step fails numerically, ``EstimatorFailure``), ``predict``
 does not raise: it returns an all-NaN action for that sub-env, the env's give-up signal (the
 env then terminates the episode with ``info["termination_reason"]`` = "policy-failed: ..."),
 and records why in ``failures[i]`` until that sub-env's next episode start.

@@ -63,8 +63,10 @@ first; any other step raises ``ValueError``. (Two times within 1e-6 dt are the s
 
 Failures are raised, never propagated as NaN: a non-finite measurement or input raises
 ``ValueError`` naming the step and leaves the filter unchanged; a step whose state or
-covariance would become non-finite (overflow) raises ``FloatingPointError``, keeps the last
-finite state and sets ``MomentumEKF.nonfinite``, after which ``update`` raises until ``reset``.
+covariance would become non-finite (overflow), or whose innovation covariance is not positive
+definite, raises ``controllers.errors.EstimatorFailure`` (a ``ControllerFailure``, so the
+episode ends as on a failed QP, and a ``FloatingPointError``), keeps the last finite state and
+sets ``MomentumEKF.nonfinite``, after which ``update`` raises until ``reset``.
 
 Implementation: one compiled kernel per step (time check, model terms at the measured (q, v),
 predict, update) on a preallocated flat workspace; the covariance is symmetrised after each
@@ -81,6 +83,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.errors import EstimatorFailure
 from controllers.estimation import E_COM, E_COM_VEL, E_DF, E_F, E_L, Estimate
 from viscobal_env import kernels as vk
 from viscobal_env.errors import DimensionError
@@ -784,8 +787,9 @@ class MomentumEKF:
             ValueError: meas.t is neither the previous time nor the previous time + dt, or
                 the measurement or u is not finite (the filter is unchanged).
             DimensionError: u is not of shape (4,).
-            FloatingPointError: the step produced a non-finite state or covariance (sets
-                ``nonfinite``), or ``nonfinite`` was already set.
+            EstimatorFailure: (a ``ControllerFailure`` and a ``FloatingPointError``) the step
+                produced a non-finite state or covariance, or an innovation covariance that is
+                not positive definite (sets ``nonfinite``), or ``nonfinite`` was already set.
         """
         if not self._ready:
             self._raise_not_ready(meas)
@@ -831,7 +835,7 @@ class MomentumEKF:
     def _raise_not_ready(self, meas: Measurement) -> None:
         if not self._is_reset:
             raise RuntimeError("MomentumEKF.update called before reset(meas)")
-        raise FloatingPointError(
+        raise EstimatorFailure(
             f"MomentumEKF step {self.steps + 1} (t = {meas.t:.6g} s): the filter became non-finite earlier; "
             "call reset()"
         )
@@ -848,7 +852,7 @@ class MomentumEKF:
         if status == STATUS_NONFINITE_INPUT:
             raise ValueError(f"{where}: {_STATUS_TEXT[status]}: z = {self.measurement.tolist()}, u = {u.tolist()}")
         self.nonfinite = True
-        raise FloatingPointError(f"{where}: {_STATUS_TEXT[status]}; the last finite state is kept")
+        raise EstimatorFailure(f"{where}: {_STATUS_TEXT[status]}; the last finite state is kept")
 
     # ---- inspection -----------------------------------------------------------------------------
     @property

@@ -9,6 +9,15 @@ class ControllerFailure(RuntimeError):
     """A controller could not produce torques (e.g. its QP failed); the episode ends there."""
 
 
+class EstimatorFailure(ControllerFailure, FloatingPointError):
+    """The state estimator's step failed numerically: the controller has no estimate to act on.
+
+    The momentum EKF's state or covariance became non-finite, or its innovation covariance is not
+    positive definite. Also a ``FloatingPointError``, what the EKF raised before it was a
+    ``ControllerFailure``.
+    """
+
+
 class SolverError(ControllerFailure):
     """A QP could not be solved; ``status`` names why.
 

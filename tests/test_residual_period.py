@@ -4,7 +4,7 @@ Both run the same episodes (same seeds, same random residuals) and must give the
 observations, rewards, flags and infos, bit for bit: falls, time-outs, pushes, joint friction,
 an unfiltered residual, noisy episodes (the EKF base, the env's noise draws), gates (on
 Pythons whose ``math.hypot`` ``python_hypot`` reproduces; the loop elsewhere), a base QP that
-fails and an EKF step that fails.
+fails and an EKF step that fails (both end the episode).
 """
 
 import sys
@@ -132,7 +132,7 @@ def test_a_base_qp_failing_in_the_middle_of_a_compiled_period_ends_it_as_the_pyt
 def _until_the_ekf_fails(python_loop: bool) -> tuple:
     """Noisy residual steps until the EKF base fails (a negative process noise from the 4th step on).
 
-    Returns (the step records, the error, the env generator's state after it).
+    Returns (the step records, the env generator's state after them).
     """
     from controllers import ekf
 
@@ -146,21 +146,25 @@ def _until_the_ekf_fails(python_loop: bool) -> tuple:
         if t == 3:  # Q = -1e3 I: the predicted covariance, and S, are no longer positive definite
             Q = wrapper.base._controllers[0].estimator._ws[ekf._Q : ekf._Q + ekf.NX * ekf.NX].reshape(ekf.NX, ekf.NX)
             Q[:] = -1e3 * np.eye(ekf.NX)
-        try:
-            records.append(env.step(rng.uniform(-1, 1, 4).astype(np.float32)))
-        except FloatingPointError as exc:
-            return records, str(exc), wrapper.env.core.rngs[0].bit_generator.state
+        records.append(env.step(rng.uniform(-1, 1, 4).astype(np.float32)))
+        if records[-1][2]:
+            return records, wrapper.env.core.rngs[0].bit_generator.state
     raise AssertionError("the EKF did not fail")
 
 
-def test_a_failing_ekf_step_in_a_compiled_period_raises_as_the_python_loop_does(compiled_calls):
-    fast, fast_error, fast_rng = _until_the_ekf_fails(python_loop=False)
-    slow, slow_error, slow_rng = _until_the_ekf_fails(python_loop=True)
-    assert len(fast) == len(slow) == 4 and compiled_calls[0] == 3  # the 4th period's first millisecond failed
+def test_a_failing_ekf_step_in_a_compiled_period_ends_the_episode_as_the_python_loop_does(compiled_calls):
+    fast, fast_rng = _until_the_ekf_fails(python_loop=False)
+    slow, slow_rng = _until_the_ekf_fails(python_loop=True)
+    assert len(fast) == len(slow) == 5 and compiled_calls[0] == 3  # the 4th period's first millisecond failed
     for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
         assert_identical(a, b, (k,))
-    assert fast_error == slow_error and "MomentumEKF step 32 (t = 0.03 s)" in fast_error, fast_error
     assert fast_rng == slow_rng  # the period's noise draws given back: none of its milliseconds was stepped
+    obs, reward, terminated, truncated, info = fast[-1]
+    assert terminated and reward == -100.0 and info["episode_steps"] == 30
+    assert info["termination_reason"] == (
+        "controller-failed: base controller tsid-adm failed at t = 0.030 s: MomentumEKF step 32 (t = 0.03 s): the "
+        "innovation covariance H P H^T + R is not positive definite; the last finite state is kept"
+    )
 
 
 def test_the_compiled_measurement_is_numpys_indexing_and_pythons_cos_and_sin(rng):
