@@ -55,15 +55,19 @@ stiffness only sets TSID-Adm's K_f. A reset and first step on a new ground take 
 (``viscobal bench env``'s ``residual_env_reset``); while every new stiffness re-solved the 21
 Riccati equations they took 21-23 ms alone and 0.2-0.35 s with three trainings on the 2 cores.
 
-**Compiled periods.** In the common case -- no gate, TSID-Adm on the compiled QP, no human
-rendering -- a step's whole period is ONE compiled call (``residual_period``): per millisecond
-the measurement from the observation, the estimate (the exact state, or the momentum EKF's step in
-a noisy episode), ``tsid_adm_step``, the base action, the residual's filter, the combination and
-the env's ``env_robot_step`` with the env's noise draws, the same compiled functions on the same
-buffers as the Python loop below, so the same bits (``tests/test_residual_period.py`` runs both on
-the same episodes); ``viscobal bench env``'s ``residual_env_step`` went from 251 to 105 us for a
-noiseless episode (docs/performance.md). A noisy episode's draws come from the env's generator
-as the loop draws them: the period's at once, the generator set back if fewer milliseconds ran.
+**Compiled periods.** A step's whole period is ONE compiled call (``residual_period``): per
+millisecond the measurement from the observation, the estimate (the exact state, or the momentum
+EKF's step in a noisy episode), ``tsid_adm_step``, the base action, the gate, the residual's
+filter, the combination and the env's ``env_robot_step`` with the env's noise draws, the same
+compiled functions on the same buffers as the Python loop below, so the same bits
+(``tests/test_residual_period.py`` runs both on the same episodes). A noisy episode's draws come
+from the env's generator as the loop draws them: the period's at once, the generator set back
+if fewer milliseconds ran. The gate's |c_hat - c*| is Python's ``math.hypot``, which the kernel
+reproduces (``agents.python_math.python_hypot``) on CPython 3.10-3.11 only; elsewhere gated
+periods keep the loop. ``viscobal bench env``: ``residual_env_step`` 251 -> 105 us (noiseless),
+noisy and gated periods 2x faster than the loop (docs/performance.md). The episode's first
+millisecond (the base starts), a base other than TSID-Adm, the "osqp" backend and human
+rendering also keep the loop.
 Any other case, or a failing base controller's millisecond, goes through the loop:
 
 Each millisecond the wrapper gets the base's action from ``ControllerPolicy.act`` and steps the
@@ -142,7 +146,8 @@ _TSID_ADM_TAU = ck.TA_SIZE + ck.TAS_TAU
 #: ``residual_period``'s "failed" codes for a millisecond it leaves to the Python loop before
 #: running anything of it: an observation ``measurement_vector`` refuses (the loop then raises as
 #: ``measurement_from_observation`` does) and a momentum-EKF step that fails (``ekf_step``'s status
-#: is not OK; it commits nothing, so the loop's own step of that millisecond fails alike and raises).
+#: is not OK; it commits nothing, so the loop's own step of that millisecond fails alike: the base
+#: gives up with an ``EstimatorFailure`` and the episode ends).
 MEASUREMENT_REFUSED = -1
 ESTIMATE_REFUSED = -2
 #: ``residual_period``'s gate modes: the residual always acts (no gate), the gate held shut for the
