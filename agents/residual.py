@@ -63,7 +63,7 @@ compiled functions on the same buffers as the Python loop below, so the same bit
 (``tests/test_residual_period.py`` runs both on the same episodes). A noisy episode's draws come
 from the env's generator as the loop draws them: the period's at once, the generator set back
 if fewer milliseconds ran. The gate's |c_hat - c*| is Python's ``math.hypot``, which the kernel
-reproduces (``agents.python_math.python_hypot``) on CPython 3.10-3.11 only; elsewhere gated
+reproduces (``agents.python_math.python_hypot``) on CPython 3.10-3.13; elsewhere gated
 periods keep the loop. ``viscobal bench env``: ``residual_env_step`` 251 -> 105 us (noiseless),
 noisy and gated periods 2x faster than the loop (docs/performance.md). The episode's first
 millisecond (the base starts), a base other than TSID-Adm, the "osqp" backend and human

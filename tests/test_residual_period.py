@@ -199,7 +199,7 @@ def test_python_hypot_is_this_pythons_math_hypot(rng):
     import math
 
     if not REPRODUCES_MATH_HYPOT:  # the gate then runs in the Python loop (the parametrized test above checks it)
-        pytest.skip(f"python_hypot reproduces CPython 3.10-3.11's math.hypot, not {sys.version.split()[0]}'s")
+        pytest.skip(f"python_hypot reproduces CPython 3.10-3.13's math.hypot, not {sys.version.split()[0]}'s")
     n = 250_000
     magnitude = np.abs(rng.normal(0.0, 1.0, n))
     x = np.concatenate([
