@@ -153,8 +153,6 @@ ESTIMATE_REFUSED = -2
 #: ``residual_period``'s gate modes: the residual always acts (no gate), the gate held shut for the
 #: period (a predictor that has not predicted a fall), the CoM-error ramp (``_gate``).
 GATE_NONE, GATE_SHUT, GATE_RAMP = 0, 1, 2
-#: ``residual_period``'s noise draws in a noiseless episode: none.
-_NO_NORMALS = np.zeros((0, ek.NORMALS_SIZE))
 
 
 @kernel
@@ -417,10 +415,8 @@ class ResidualControllerWrapper(gym.Wrapper):
         env and the env's generator booked as the Python loop books them (a failed millisecond
         is left to the caller).
 
-        A noisy episode's draws: the env's ``run`` draws ``ek.NORMALS_SIZE`` standard normals
-        from the robot's generator before each millisecond; the period's are drawn here at once
-        (the same numbers: NumPy fills an array from the stream in order) and, if fewer
-        milliseconds ran, the generator is set back and advanced by the draws of those only.
+        A noisy episode's draws: the period's, at once (``RobotBatch.draw_noise_ahead``), and the
+        generator left as the loop would leave it (``RobotBatch.keep_noise``).
         """
         env = self.env
         if self._first or not env.episode_running or env.render_mode == "human":
@@ -430,20 +426,14 @@ class ResidualControllerWrapper(gym.Wrapper):
         elif not REPRODUCES_MATH_HYPOT:
             return None
         else:
-            shut = self._predictor is not None and not (self._decision is not None and self._decision["fall_predicted"])
-            gate_mode, (e_on, e_full) = (GATE_SHUT if shut else GATE_RAMP), self.gate_com_error
+            gate_mode, (e_on, e_full) = (GATE_SHUT if self._held_shut() else GATE_RAMP), self.gate_com_error
         arrays = self.base.compiled_steps()
         if arrays is None:
             return None
         estimator, controller, com_ref = arrays
         core = env.core
         period = self.policy_period
-        rng = core.rngs[0]
-        if core.factors[0].noise:
-            rng_state = rng.bit_generator.state
-            normals = rng.standard_normal((period, ek.NORMALS_SIZE))
-        else:
-            normals = _NO_NORMALS
+        normals, noise_token = core.draw_noise_ahead(0, period)
         smoother, smoother_state, smoothed = self._smoother.kernel_arguments()
         base = np.empty(4, dtype=np.float32)
         period_sums = np.zeros(7)
@@ -454,9 +444,7 @@ class ResidualControllerWrapper(gym.Wrapper):
             core.torque_limits, OBS_BOUNDS64, OBS_BOX32, core.cfg, normals, self._meas, self._zeros, smoothed, base,
             period_sums,
         )  # fmt: skip
-        if normals.shape[0] and n < period:
-            rng.bit_generator.state = rng_state
-            rng.standard_normal((n, ek.NORMALS_SIZE))
+        core.keep_noise(0, noise_token, n, period)
         self.base.count_steps(n, ang_mom, theta, n + (failed > 0))  # a failed QP's millisecond estimated first
         for j in range(5):
             sums[j] += float(period_sums[j])
@@ -473,10 +461,14 @@ class ResidualControllerWrapper(gym.Wrapper):
             return 1.0
         if self.base.failures[0] is not None:
             return 0.0
-        if self._predictor is not None and not (self._decision is not None and self._decision["fall_predicted"]):
+        if self._held_shut():
             return 0.0
         e_on, e_full = self.gate_com_error
         return min(max((self.base.com_error() - e_on) / (e_full - e_on), 0.0), 1.0)
+
+    def _held_shut(self) -> bool:
+        """True while a predictor holds the gate shut: it has not decided yet, or it predicted a recovery."""
+        return self._predictor is not None and not (self._decision is not None and self._decision["fall_predicted"])
 
     def _decide(self, obs: np.ndarray, time: float, ended: bool) -> None:
         """Record this policy step's frame; at the first that ends above e_on, the predictor's decision."""

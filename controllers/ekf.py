@@ -812,7 +812,7 @@ class MomentumEKF:
         est.theta = theta
         return est
 
-    def kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """(model parameters, terms buffer, estimate vector, workspace): ``ekf_step``'s arrays.
 
         For a caller that runs ``update`` in its own compiled loop (``agents.residual``), with

@@ -120,8 +120,9 @@ def usable_cpus() -> int:
 
 #: The least physics per batched step, in robot-milliseconds (n_envs x policy_period), worth
 #: spreading over threads by default: a step of 32 holds ~150 us of compiled work, of which a
-#: second thread saves far more than the pool's hand-off costs (~10-20 us on the project's 2-core
-#: machines). Below it the hand-off and the waking of the pool's threads eat the gain: n_envs 8
+#: second thread saves far more than the pool's hand-off costs (2-11 us a step on the project's
+#: 2-core machines: the batch step alone on 1 and 2 threads, against half the 1-thread time,
+#: docs/performance.md). Below it the hand-off and the waking of the pool's threads eat the gain: n_envs 8
 #: at 1 ms per step (8) ran PPO's rollouts no faster on 2 threads (-1.4 us per env step, paired
 #: median over 40 interleaved rounds), n_envs 8 at 10 ms (80, the shipped PPO entry) 1-15 %
 #: faster, and 32 robots at 1 ms stepped 1.05-1.4x faster (``viscobal bench env``).

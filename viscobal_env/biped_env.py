@@ -221,8 +221,7 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         if not self._advance(action):
             return self.core.give_up(0)
         result = self.core.step_result(0)
-        if result[2] or result[3]:
-            self._ended = True
+        self.book_core_step(result[2] or result[3])
         return result
 
     def step_quiet(self, action) -> tuple[np.ndarray, float, bool, bool]:
@@ -238,8 +237,7 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         if not self._advance(action):
             return self.core.give_up(0)[:4]
         outcome = self.core.step_outcome(0)
-        if outcome[2] or outcome[3]:
-            self._ended = True
+        self.book_core_step(outcome[2] or outcome[3])
         return outcome
 
     @property
@@ -248,12 +246,12 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         return not self._ended
 
     def book_core_step(self, ended: bool) -> None:
-        """Record env steps a caller ran on ``core`` itself (robot 0, ``env_kernels.env_robot_step``).
+        """Record that the episode was stepped, and is over if ``ended`` (the last step terminated or truncated it).
 
-        What ``step_quiet`` records after its own: the episode was stepped, and it is over if
-        ``ended`` (its last step terminated or truncated it). For a wrapper that runs whole
-        periods of its inner loop in one compiled call (``agents.residual``); the caller must
-        have checked ``episode_running`` and must not render.
+        What ``step`` and ``step_quiet`` record after their step; also for a wrapper that runs
+        whole periods of its inner loop on ``core`` itself in one compiled call (robot 0,
+        ``env_kernels.env_robot_step``: ``agents.residual``), which must have checked
+        ``episode_running`` and must not render.
         """
         self._last_step = "step"
         if ended:
@@ -299,7 +297,6 @@ class VisoElasticBalanceEnv(TaskAttributes, gym.Env):
         human = self.render_mode == "human"
         frame = core.work[0, ek.W_STEPS] // self.frame_skip if human else 0.0
         core.run(core.all_robots)
-        self._last_step = "step"
         if human and core.work[0, ek.W_STEPS] // self.frame_skip > frame:
             self.render()  # after an env step that crossed a frame boundary (every frame_skip ms at period 1)
         return True

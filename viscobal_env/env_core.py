@@ -52,6 +52,8 @@ OBS_LOW64 = OBS_LOW.astype(np.float64)
 OBS_HIGH64 = OBS_HIGH.astype(np.float64)
 OBS_BOUNDS64 = np.stack([OBS_LOW64, OBS_HIGH64])
 OBS_BOX32 = np.stack([OBS_LOW, OBS_HIGH]).astype(np.float32)
+#: ``RobotBatch.draw_noise_ahead``'s draws for a noiseless episode: none.
+_NO_NORMALS = np.zeros((0, ek.NORMALS_SIZE))
 GIVE_UP_REASON = "policy-failed: the policy returned an all-NaN action (its signal that it cannot act)"
 ENVELOPE_REASON = "the observation left its physical envelope (observation_space bounds)"
 NOISY_ENVELOPE_REASON = "the measured (noisy) observation left its envelope (observation_space bounds)"
@@ -321,6 +323,33 @@ class RobotBatch:
             ek.env_batch_step_threaded(self.threads, *args)
         else:
             ek.env_batch_step(*args)
+
+    def draw_noise_ahead(self, i: int, steps: int) -> tuple[np.ndarray, dict | None]:
+        """The noise draws ``run`` would make for robot i's next ``steps`` steps, made now.
+
+        For a caller that runs those steps on the core's arrays itself (``agents.residual``).
+        Returns (normals, token): ``normals`` (steps, ``NORMALS_SIZE``), row k the draws of step
+        k (NumPy fills an array from the stream in order, so they are the numbers ``run`` would
+        draw one step at a time), and the generator's state before them; for a noiseless
+        episode, no rows and None (nothing drawn). The caller writes row k into the robot's
+        workspace before its step k and must then hand the token back with ``keep_noise``.
+        """
+        if i not in self._noisy_rows:
+            return _NO_NORMALS, None
+        rng = self.rngs[i]
+        state = rng.bit_generator.state
+        return rng.standard_normal((steps, ek.NORMALS_SIZE)), state
+
+    def keep_noise(self, i: int, token: dict | None, steps_run: int, steps_drawn: int) -> None:
+        """After ``draw_noise_ahead(i, steps_drawn)``: leave robot i's generator as ``run`` would after ``steps_run``.
+
+        If fewer steps ran than were drawn for (an episode end, a failure), the generator is set
+        back to ``token`` and advanced by the draws of the steps that ran only.
+        """
+        if token is not None and steps_run < steps_drawn:
+            rng = self.rngs[i]
+            rng.bit_generator.state = token
+            rng.standard_normal((steps_run, ek.NORMALS_SIZE))
 
     # ---- results ----------------------------------------------------------------------------------
     def reason(self, i: int) -> str:
