@@ -7,6 +7,7 @@ import sys
 import numpy as np
 
 from viscobal.bench import run_suite
+from viscobal.bench_stats import paired_ratio
 from viscobal.cli import main
 
 
@@ -64,8 +65,12 @@ def test_the_vector_lines_are_timed_in_turns_and_carry_their_ratios(monkeypatch)
     assert fields == {
         "threads": min(32, thread_pool.pool_size()),
         "x_one_thread": round(float(np.median(one)) / float(np.median(threaded)), 3),
+        "x_one_thread_paired": paired_ratio(one, threaded),
     }
-    assert sync_fields == {"x_batched": round(float(np.median(sync)) / float(np.median(one)), 3)}
+    assert sync_fields == {
+        "x_batched": round(float(np.median(sync)) / float(np.median(one)), 3),
+        "x_batched_paired": paired_ratio(sync, one),
+    }
     assert len(one) == len(threaded) == len(sync) == 3 and min(one + threaded + sync) > 0
 
 
@@ -101,6 +106,9 @@ def test_the_train_suite_times_its_lines_in_turns_and_reports_the_hopper_ratio(m
     assert [json.loads(line) for line in stream.getvalue().splitlines()] == rows
     assert rows[1]["median_us"] == 20.0 and rows[1]["runs"] == 3
     assert rows[2]["x_ours"] == 3.1 and rows[2]["x_free_env"] == 6.2 and "x_ours" not in rows[1]
+    # three rounds are too few for a 95 % interval of the median: the whole range, with its coverage
+    assert rows[2]["x_ours_paired"] == {"median": 3.1, "low": 3.1, "high": 3.1, "coverage": 0.75}
+    assert rows[2]["x_free_env_paired"] == {"median": 6.2, "low": 6.2, "high": 6.2, "coverage": 0.75}
     from train.run import auto_env_threads
 
     assert rows[1]["env_threads"] == auto_env_threads(bench_train.N_ENVS) and "env_threads" not in rows[2]

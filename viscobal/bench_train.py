@@ -24,6 +24,10 @@ instead of on whichever line happened to run then. Each Hopper line carries ``x_
 median over our line's: the ratio the issue's acceptance asks about. The Hopper rollout line also
 carries ``x_free_env``, its median over the floor's: the ``x_ours`` an env that cost nothing would
 score in the same run, the ceiling of ``x_ours`` (SB3's own work per step is in both lines).
+Each ratio also comes round by round, ``x_ours_paired`` and ``x_free_env_paired``: the median of
+the rounds' ratios and its distribution-free confidence interval (``viscobal.bench_stats``), so
+that a verdict such as "Hopper costs at least 3x ours in this run" can be read beyond the
+machine's noise (it holds so only if the interval's ``low`` is above 3).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import statistics
 import time
 from collections.abc import Callable
 
+from viscobal.bench_stats import paired_ratio
 from viscobal_env.errors import ConfigError
 
 N_ENVS = 8
@@ -193,9 +198,16 @@ def bench_ppo_learns(runs: int) -> dict:
 
 
 def _with_ratios(times: dict[str, list[float]], hopper: str, over: dict[str, str]) -> dict:
-    """``times`` with the Hopper line's extra fields: per field of ``over``, its median over that line's median."""
+    """``times`` with the Hopper line's extra fields, per field of ``over`` (name: line).
+
+    The field is the Hopper median over that line's median; ``<field>_paired`` the round-by-round
+    ratios' median and interval (``viscobal.bench_stats``).
+    """
     hopper_median = statistics.median(times[hopper])
-    fields = {field: round(hopper_median / statistics.median(times[line]), 3) for field, line in over.items()}
+    fields = {}
+    for field, line in over.items():
+        fields[field] = round(hopper_median / statistics.median(times[line]), 3)
+        fields[f"{field}_paired"] = paired_ratio(times[hopper], times[line])
     return {**times, hopper: (times[hopper], fields)}
 
 

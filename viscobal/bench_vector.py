@@ -13,7 +13,9 @@ directly with each other and with ``env_step`` (one single-env step):
   and ``x_batched``, its median over the first line's.
 
 The three envs take turns, one run each per round, so that a slow spell of the machine falls on
-all of them alike and the ratios compare the envs, not the moments they ran at.
+all of them alike and the ratios compare the envs, not the moments they ran at. Each ratio also
+comes round by round (``x_one_thread_paired``, ``x_batched_paired``: the median of the rounds'
+ratios and its distribution-free confidence interval, ``viscobal.bench_stats``).
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ import statistics
 import time
 
 import numpy as np
+
+from viscobal.bench_stats import paired_ratio
 
 NUM_ROBOTS = 32
 BATCH = 10  # vector steps per timed run
@@ -78,15 +82,22 @@ def bench_vector_envs(runs: int) -> dict:
         for env in envs.values():
             env.close()
     medians = {name: statistics.median(t) for name, t in times.items()}
-    one = medians["vector_env_step_n32"]
+    one, threaded, sync = (times[name] for name in envs)
     return {
-        "vector_env_step_n32": times["vector_env_step_n32"],
+        "vector_env_step_n32": one,
         "vector_env_step_n32_threaded": (
-            times["vector_env_step_n32_threaded"],
-            {"threads": threads, "x_one_thread": round(one / medians["vector_env_step_n32_threaded"], 3)},
+            threaded,
+            {
+                "threads": threads,
+                "x_one_thread": round(medians["vector_env_step_n32"] / medians["vector_env_step_n32_threaded"], 3),
+                "x_one_thread_paired": paired_ratio(one, threaded),
+            },
         ),
         "sync_vector_env_step_n32": (
-            times["sync_vector_env_step_n32"],
-            {"x_batched": round(medians["sync_vector_env_step_n32"] / one, 3)},
+            sync,
+            {
+                "x_batched": round(medians["sync_vector_env_step_n32"] / medians["vector_env_step_n32"], 3),
+                "x_batched_paired": paired_ratio(sync, one),
+            },
         ),
     }
