@@ -793,3 +793,20 @@ def test_the_residual_wrapper_takes_only_a_bare_torque_env():
         ResidualControllerWrapper(VisoElasticBalanceEnv(action_mode="torque_offset"))
     with pytest.raises(ValueError, match=r"action_smoothing 'none', policy_period 2"):
         ResidualControllerWrapper(VisoElasticBalanceEnv(policy_period=2))
+
+
+def test_the_residual_env_and_its_wrapper_share_their_defaults():
+    """The registered env repeats the wrapper's arguments in its signature: the same names and defaults."""
+    import inspect
+
+    from agents.residual import ResidualControllerWrapper, VisoElasticBalanceResidualEnv
+
+    wrapper = dict(inspect.signature(ResidualControllerWrapper).parameters)
+    wrapper.pop("env")
+    env = {
+        name: p
+        for name, p in inspect.signature(VisoElasticBalanceResidualEnv).parameters.items()
+        if p.kind != p.VAR_KEYWORD
+    }
+    assert list(env) == list(wrapper)
+    assert {name: p.default for name, p in env.items()} == {name: p.default for name, p in wrapper.items()}
