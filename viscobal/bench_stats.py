@@ -5,13 +5,15 @@ Lines that are compared are timed in rounds, one run of each line per round (``b
 ratio of the lines' medians, ``paired_ratio`` gives the ratios round by round (line A's run over
 line B's run of the same round) and a distribution-free confidence interval of their median:
 with the n ratios sorted, r_(1) <= ... <= r_(n), the interval [r_(k), r_(n+1-k)] holds the
-median of their distribution with probability
+median of their distribution with probability at least
 
     coverage(k) = 1 - 2 P(X <= k - 1),  X ~ Binomial(n, 1/2),
 
-whatever that distribution is (the rounds independent), and k is the largest with
-coverage(k) >= ``level``. With too few rounds for the level (n < 6 for 95 %) the interval is the
-whole range, k = 1, with the smaller coverage it has. A verdict such as "A is at least 3x B in
+whatever that distribution is (exactly coverage(k) for a continuous one), the rounds taken as
+independent: a slow spell of the machine that outlasts a round moves both runs of the round and
+mostly cancels in their ratio. k is the largest with coverage(k) >= ``level``. With too few
+rounds for the level (n < 6 for 95 %) the interval is the whole range, k = 1, with the smaller
+coverage it has. A verdict such as "A is at least 3x B in
 this run" holds beyond the machine's noise only if the interval's low end is above it.
 """
 
