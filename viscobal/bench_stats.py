@@ -13,8 +13,8 @@ whatever that distribution is (exactly coverage(k) for a continuous one), the ro
 independent: a slow spell of the machine that outlasts a round moves both runs of the round and
 mostly cancels in their ratio. k is the largest with coverage(k) >= ``level``. With too few
 rounds for the level (n < 6 for 95 %) the interval is the whole range, k = 1, with the smaller
-coverage it has. A verdict such as "A is at least 3x B in
-this run" holds beyond the machine's noise only if the interval's low end is above it.
+coverage it has. A verdict such as "A is at least 3x B in this run" holds beyond the machine's
+noise only if the interval's low end is above it.
 """
 
 from __future__ import annotations

@@ -82,7 +82,9 @@ def bench_vector_envs(runs: int) -> dict:
         for env in envs.values():
             env.close()
     medians = {name: statistics.median(t) for name, t in times.items()}
-    one, threaded, sync = (times[name] for name in envs)
+    one = times["vector_env_step_n32"]
+    threaded = times["vector_env_step_n32_threaded"]
+    sync = times["sync_vector_env_step_n32"]
     return {
         "vector_env_step_n32": one,
         "vector_env_step_n32_threaded": (
