@@ -30,3 +30,21 @@ def test_every_cited_model_section_exists():
     assert cited, "no citation found"
     missing = sorted(cited - headings - table_rows)
     assert missing == [], f"cited sections missing from docs/model.md: {missing}"
+
+
+def test_the_readme_command_table_lists_exactly_each_commands_flags():
+    """README.md's command table gives each command's usage: the same flags as its argparse parser."""
+    import argparse
+
+    from viscobal.cli import build_parser
+
+    subparsers = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    rows = [line for line in (ROOT / "README.md").read_text().splitlines() if line.startswith("| `viscobal ")]
+    documented = {}
+    for row in rows:
+        usage = row.split("` | ")[0]
+        documented[re.match(r"\| `viscobal (\w+)", usage).group(1)] = set(re.findall(r"--[a-z][a-z-]*", usage))
+    assert set(documented) == set(subparsers.choices)
+    for command, parser in subparsers.choices.items():
+        flags = {s for a in parser._actions for s in a.option_strings if s.startswith("--") and s != "--help"}
+        assert documented[command] == flags, (command, sorted(documented[command] ^ flags))
