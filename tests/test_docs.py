@@ -48,3 +48,15 @@ def test_the_readme_command_table_lists_exactly_each_commands_flags():
     for command, parser in subparsers.choices.items():
         flags = {s for a in parser._actions for s in a.option_strings if s.startswith("--") and s != "--help"}
         assert documented[command] == flags, (command, sorted(documented[command] ^ flags))
+
+
+def test_every_relative_link_and_image_in_the_documents_resolves():
+    """A moved figure or renamed document breaks a Markdown link; the repository's own links all resolve."""
+    broken = []
+    for path in _tracked_text_files():
+        if path.suffix != ".md":
+            continue
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text()):
+            if not target.startswith(("http://", "https://")) and not (path.parent / target).exists():
+                broken.append(f"{path.relative_to(ROOT)}: {target}")
+    assert broken == []
