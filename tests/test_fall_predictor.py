@@ -197,7 +197,7 @@ def test_the_shipped_predictor_leaves_a_recovery_of_its_data_to_the_base():
     assert info["gate_decision"]["fall_predicted"] is False and info["residual_gate_max"] == 0.0
 
 
-@pytest.mark.parametrize("name", ["tsid-adm-hard", "tsid-adm-hard-9k"])
+@pytest.mark.parametrize("name", ["tsid-adm-hard", "tsid-adm-hard-9k", "tsid-adm-broad"])
 def test_the_sensitivity_document_counts_the_predictor_decisions_of_its_episodes(name):
     """docs/residual.md section 5: a flagged fall and a recovery of a shipped predictor's data, counted as such.
 
