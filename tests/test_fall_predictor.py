@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from agents.fall_predictor import FRAME_SIZE, FallPredictor, stacked
+from agents.fall_predictor import FRAME_SIZE, PREDICTOR_DIR, FallPredictor, stacked
 from viscobal_env.errors import ConfigError
 
 ZERO = np.zeros(4, dtype=np.float32)
@@ -197,12 +197,12 @@ def test_the_shipped_predictor_leaves_a_recovery_of_its_data_to_the_base():
     assert info["gate_decision"]["fall_predicted"] is False and info["residual_gate_max"] == 0.0
 
 
-@pytest.mark.parametrize("name", ["tsid-adm-hard", "tsid-adm-hard-9k", "tsid-adm-broad"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in PREDICTOR_DIR.glob("*.json")))
 def test_the_sensitivity_document_counts_the_predictor_decisions_of_its_episodes(name):
     """docs/residual.md section 5: a flagged fall and a recovery of a shipped predictor's data, counted as such.
 
-    Each shipped file's recorded decisions reproduce: its first flagged fall is flagged again and
-    its first recovery (its data's) is left to the base.
+    Each shipped file's recorded decisions reproduce (every file of ``PREDICTOR_DIR``): its first
+    flagged fall is flagged again and its first recovery (its data's) is left to the base.
     """
     from train.residual_sensitivity import _predictor_lines, gate_signals
 

@@ -10,8 +10,10 @@ median of their distribution with probability at least
     coverage(k) = 1 - 2 P(X <= k - 1),  X ~ Binomial(n, 1/2),
 
 whatever that distribution is (exactly coverage(k) for a continuous one), the rounds taken as
-independent: a slow spell of the machine that outlasts a round moves both runs of the round and
-mostly cancels in their ratio. k is the largest with coverage(k) >= ``level``. With too few
+independent. That is an assumption, not a measurement: the pairing is meant to cancel a slow
+spell of the machine that outlasts a round (it moves both runs of the round), and a spell
+shorter than a round still falls on one run of the pair only. k is the largest with
+coverage(k) >= ``level``. With too few
 rounds for the level (n < 6 for 95 %) the interval is the whole range, k = 1, with the smaller
 coverage it has. A verdict such as "A is at least 3x B in this run" holds beyond the machine's
 noise only if the interval's low end is above it.
