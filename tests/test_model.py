@@ -154,5 +154,19 @@ def test_bad_input_is_refused():
     bad[2] = 2.0
     with pytest.raises(ValueError, match="norm 1"):
         model.terms(bad, np.zeros(7))
+    with pytest.raises(ValueError, match="norm 1"):
+        model.static_torques(bad, np.zeros(4))
+    with pytest.raises(DimensionError, match=r"f must have shape \(4,\)"):
+        model.static_torques(q, np.zeros(3))
     with pytest.raises(ValueError, match="base_mass must be a finite number > 0"):
         BipedParams(base_mass=-1.0)
+
+
+def test_static_torques_do_not_depend_on_the_workspace_they_are_computed_in():
+    # the simulator computes them in a workspace it reuses at every reset (compute_static_torques)
+    model = BipedModel()
+    q = reference_configuration()
+    q[4], q[5] = 0.1, -0.02
+    f = np.array([3.0, 120.0, -5.0, 90.0])
+    dirty = model.terms(reference_configuration(), np.arange(7.0))
+    np.testing.assert_array_equal(model.compute_static_torques(q, f, dirty), model.static_torques(q, f))

@@ -257,3 +257,32 @@ def test_the_study_initial_velocity_is_the_same_on_every_ground():
         assert np.array_equal(v, v_once), alpha
         assert model.terms(q, v).com_vel[0] == speed_once
         assert np.array_equal(q, study_initial_configuration(model, SimConfig(stiffness_multiplier=float(alpha))))
+
+
+def _trajectory(sim: Simulator, steps: int = 200) -> np.ndarray:
+    """The state rows of ``steps`` steps from the study's start, holding the static torques of the reset."""
+    sim.reset()
+    tau = sim.static_torques() + np.array([1.0, -20.0, -1.0, 10.0])
+    rows = []
+    for _ in range(steps):
+        assert sim.step(tau)
+        rows.append(np.concatenate([sim.q, sim.v, sim.f, sim.df]))
+    return np.array(rows)
+
+
+def test_a_reconfigured_simulator_runs_the_same_bits_as_a_new_one():
+    # env_core resets one simulator per robot on each episode's ground (``configure``) instead
+    # of building a new one: the two must be indistinguishable, whatever ran before
+    soft_filtered = SimConfig(stiffness_multiplier=0.05, damping_ratio=0.5, torque_filter_cutoff_hz=30.0)
+    stiff_coulomb = SimConfig(stiffness_multiplier=0.8, friction_coefficient=0.2, joint_coulomb="published")
+    reused = Simulator(stiff_coulomb)
+    _trajectory(reused)
+    reused.configure(soft_filtered)
+    assert reused.config is soft_filtered
+    with pytest.raises(SimulationDiverged, match="never reset"):
+        reused.step(np.zeros(4))
+    np.testing.assert_array_equal(_trajectory(reused), _trajectory(Simulator(soft_filtered)))
+    reused.configure(stiff_coulomb)
+    np.testing.assert_array_equal(_trajectory(reused), _trajectory(Simulator(stiff_coulomb)))
+    with pytest.raises(TypeError, match="config must be a SimConfig, got dict"):
+        reused.configure({"stiffness_multiplier": 0.5})

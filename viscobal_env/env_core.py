@@ -221,8 +221,12 @@ class RobotBatch:
                 torque_filter_cutoff_hz=NOISY_TORQUE_FILTER_HZ if f.torque_filter else None,
                 joint_coulomb=f.coulomb,
             )
-            sim = Simulator(config, self.model)
-            cached = (key, sim, study_initial_configuration(self.model, sim.config))
+            if cached is None:
+                sim = Simulator(config, self.model)
+            else:  # the robot's simulator on its new ground
+                sim = cached[1]
+                sim.configure(config)
+            cached = (key, sim, study_initial_configuration(self.model, config))
             self._sims[i] = cached
         return cached
 

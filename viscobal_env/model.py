@@ -22,6 +22,20 @@ from viscobal_env.robot import NQ, NU, NV, BipedParams, reference_configuration
 from viscobal_env.validation import as_vector
 
 
+def check_configuration(q) -> np.ndarray:
+    """``q`` as a finite float64 (8,) whose (q[2], q[3]) is a unit vector, or raise.
+
+    Raises:
+        DimensionError: q is not (8,).
+        ValueError: q is not finite, or (q[2], q[3]) is not a unit vector (to 1e-6).
+    """
+    q = as_vector("q", q, NQ, "m, rad")
+    norm = float(np.hypot(q[2], q[3]))
+    if abs(norm - 1.0) > 1e-6:
+        raise ValueError(f"q[2:4] must be (cos theta, sin theta) with norm 1, got norm {norm:.9g}")
+    return q
+
+
 class ModelTerms:
     """Named views of the flat workspace filled by ``rigid_body_terms``.
 
@@ -138,11 +152,8 @@ class BipedModel:
             DimensionError: q is not (8,) or v not (7,).
             ValueError: q or v is not finite, or (q[2], q[3]) is not a unit vector.
         """
-        q = as_vector("q", q, NQ, "m, rad")
+        q = check_configuration(q)
         v = as_vector("v", v, NV, "m/s, rad/s")
-        norm = float(np.hypot(q[2], q[3]))
-        if abs(norm - 1.0) > 1e-6:
-            raise ValueError(f"q[2:4] must be (cos theta, sin theta) with norm 1, got norm {norm:.9g}")
         return self.compute(q, v, ModelTerms(), full=True)
 
     def integrate(self, q, dq) -> np.ndarray:
@@ -159,9 +170,13 @@ class BipedModel:
         Returns the actuated rows of ``h(q, 0) - Jc^T f`` [N m, N], joint order
         (rhip, rknee, lhip, lknee). The base rows balance only if f does (Newton-Euler).
         """
-        terms = self.terms(q, np.zeros(NV))
-        f = as_vector("f", f, 4, "N")
-        return (terms.h - terms.Jc.T @ f)[3:]
+        q = check_configuration(q)
+        return self.compute_static_torques(q, as_vector("f", f, 4, "N"), ModelTerms())
+
+    def compute_static_torques(self, q: np.ndarray, f: np.ndarray, work: ModelTerms) -> np.ndarray:
+        """``static_torques`` without checks (hot path): q (8,) and f (4,) float64; fills ``work`` at (q, 0)."""
+        self.compute(q, np.zeros(NV), work, full=True)
+        return (work.h - work.Jc.T @ f)[3:]
 
     def null_space_velocity(self, q, v) -> np.ndarray:
         """Project v on the null space of the contact Jacobian: (I - Jc^+ Jc) v (Euclidean)."""

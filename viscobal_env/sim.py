@@ -24,7 +24,7 @@ import numpy as np
 from viscobal_env import kernels as k
 from viscobal_env.config import INTEGRATORS, SimConfig
 from viscobal_env.errors import DimensionError, SimulationDiverged
-from viscobal_env.model import BipedModel, ModelTerms
+from viscobal_env.model import BipedModel, ModelTerms, check_configuration
 from viscobal_env.robot import NQ, NV, STUDY_Q0, STUDY_V0
 from viscobal_env.validation import as_vector
 
@@ -76,6 +76,26 @@ def study_initial_velocity(model: BipedModel, q: np.ndarray) -> np.ndarray:
     return model.null_space_velocity(q, STUDY_V0)
 
 
+def _sim_params(cfg: SimConfig) -> np.ndarray:
+    """The parameter vector (``kernels`` ``S_*`` layout) of the physics of ``cfg``."""
+    sp = np.zeros(k.SIM_PARAMS_SIZE)
+    sp[k.S_KY] = sp[k.S_KZ] = cfg.stiffness
+    sp[k.S_BY] = sp[k.S_BZ] = cfg.damping
+    sp[k.S_MU] = cfg.friction_coefficient if cfg.slip else -1.0
+    sp[k.S_DT] = cfg.sub_dt
+    sp[k.S_NSUB] = cfg.n_substeps
+    sp[k.S_FILTER_TAU] = (
+        1.0 / (2.0 * math.pi * cfg.torque_filter_cutoff_hz) if cfg.torque_filter_cutoff_hz is not None else -1.0
+    )
+    sp[k.S_COULOMB : k.S_COULOMB + 4] = cfg.coulomb_friction
+    sp[k.S_FORCE_BOUND] = cfg.max_contact_force
+    sp[k.S_FORCE_LAG] = 1.0 if cfg.force_lag else 0.0
+    sp[k.S_SPRING_K : k.S_SPRING_K + 4] = cfg.joint_spring_stiffness
+    sp[k.S_SPRING_REST : k.S_SPRING_REST + 4] = cfg.joint_spring_rest
+    sp[k.S_POS_WEIGHT] = INTEGRATORS[cfg.integrator]
+    return sp
+
+
 class Simulator:
     """Simulates the biped on visco-elastic ground.
 
@@ -91,31 +111,28 @@ class Simulator:
     def __init__(self, config: SimConfig | None = None, model: BipedModel | None = None) -> None:
         self.config = config if config is not None else SimConfig()
         self.model = model if model is not None else BipedModel()
-        cfg = self.config
-        sp = np.zeros(k.SIM_PARAMS_SIZE)
-        sp[k.S_KY] = sp[k.S_KZ] = cfg.stiffness
-        sp[k.S_BY] = sp[k.S_BZ] = cfg.damping
-        sp[k.S_MU] = cfg.friction_coefficient if cfg.slip else -1.0
-        sp[k.S_DT] = cfg.sub_dt
-        sp[k.S_NSUB] = cfg.n_substeps
-        sp[k.S_FILTER_TAU] = (
-            1.0 / (2.0 * math.pi * cfg.torque_filter_cutoff_hz) if cfg.torque_filter_cutoff_hz is not None else -1.0
-        )
-        sp[k.S_COULOMB : k.S_COULOMB + 4] = cfg.coulomb_friction
-        sp[k.S_FORCE_BOUND] = cfg.max_contact_force
-        sp[k.S_FORCE_LAG] = 1.0 if cfg.force_lag else 0.0
-        sp[k.S_SPRING_K : k.S_SPRING_K + 4] = cfg.joint_spring_stiffness
-        sp[k.S_SPRING_REST : k.S_SPRING_REST + 4] = cfg.joint_spring_rest
-        sp[k.S_POS_WEIGHT] = INTEGRATORS[cfg.integrator]
-        self._sp = sp
+        self._sp = _sim_params(self.config)
         self._x = np.zeros(k.STATE_SIZE)
         self._make_views()
         self.terms = ModelTerms()
+        self._static_terms = ModelTerms()  # the workspace of ``static_torques``
         self.rest_positions = self.model.reference_foot_positions
         self.time = 0.0
         self.steps = 0
         self.diverged = False
         self.divergence_reason = ""
+        self._is_reset = False
+
+    def configure(self, config: SimConfig) -> None:
+        """Give this simulator the physics of ``config`` (same model); it must be ``reset`` before stepping.
+
+        What a task that resets one simulator on a new ground at each episode calls instead of
+        building a new ``Simulator`` (``viscobal_env.env_core``): the result is the same.
+        """
+        if not isinstance(config, SimConfig):
+            raise TypeError(f"config must be a SimConfig, got {type(config).__name__}")
+        self.config = config
+        self._sp[:] = _sim_params(config)
         self._is_reset = False
 
     _VIEWS = (
@@ -175,11 +192,8 @@ class Simulator:
             q0, v0 = study_initial_state(self.model, self.config)
             q = q0 if q is None else q
             v = v0 if v is None else v
-        q = as_vector("q", q, NQ, "m, rad")
+        q = check_configuration(q)
         v = as_vector("v", v, NV, "m/s, rad/s")
-        norm = float(np.hypot(q[2], q[3]))
-        if abs(norm - 1.0) > 1e-6:
-            raise ValueError(f"q[2:4] must be (cos theta, sin theta) with norm 1, got norm {norm:.9g}")
         self._q[:] = q
         self._v[:] = v
         self._rest[:] = self.rest_positions
@@ -313,7 +327,7 @@ class Simulator:
 
     def static_torques(self) -> np.ndarray:
         """Joint torques balancing gravity against the current contact forces at v = 0."""
-        return self.model.static_torques(self._q, self._f)
+        return self.model.compute_static_torques(self._q, self._f, self._static_terms)
 
     def spring_energy(self) -> float:
         """Elastic energy stored in the contact springs, 1/2 K |p - p0|^2 for feet in contact [J]."""

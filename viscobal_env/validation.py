@@ -38,7 +38,7 @@ def as_vector(name: str, value, size: int, unit: str) -> np.ndarray:
         raise ConfigError(f"{name} must be {size} real numbers [{unit}], got {value!r} ({exc})") from None
     if arr.shape != (size,):
         raise DimensionError(f"{name} must have shape ({size},) [{unit}], got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite [{unit}], got {arr.tolist()}")
     return arr
 
