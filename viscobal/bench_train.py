@@ -192,7 +192,7 @@ def _threads_field() -> dict:
 def bench_ppo_learns(runs: int) -> dict:
     """A whole PPO ``learn`` of one rollout per env step on ``VisoElasticBalance-v0`` and Hopper-v5, interleaved."""
     makers = {"ppo_learn_step_n8": _viscobal_vec_env, "hopper_ppo_learn_step_n8": _hopper_vec_env}
-    times = _interleaved(makers, _learn_time, max(3, runs // 20))
+    times = _interleaved(makers, _learn_time, max(6, runs // 10))
     lines = _with_ratios(times, "hopper_ppo_learn_step_n8", {"x_ours": "ppo_learn_step_n8"})
     return {**lines, "ppo_learn_step_n8": (times["ppo_learn_step_n8"], _threads_field())}
 
