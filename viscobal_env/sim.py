@@ -109,9 +109,7 @@ class Simulator:
     """
 
     def __init__(self, config: SimConfig | None = None, model: BipedModel | None = None) -> None:
-        self.config = config if config is not None else SimConfig()
         self.model = model if model is not None else BipedModel()
-        self._sp = _sim_params(self.config)
         self._x = np.zeros(k.STATE_SIZE)
         self._make_views()
         self.terms = ModelTerms()
@@ -121,18 +119,19 @@ class Simulator:
         self.steps = 0
         self.diverged = False
         self.divergence_reason = ""
-        self._is_reset = False
+        self.configure(config if config is not None else SimConfig())
 
     def configure(self, config: SimConfig) -> None:
         """Give this simulator the physics of ``config`` (same model); it must be ``reset`` before stepping.
 
-        What a task that resets one simulator on a new ground at each episode calls instead of
-        building a new ``Simulator`` (``viscobal_env.env_core``): the result is the same.
+        The constructor sets its physics here too, so a reconfigured simulator is a new one of
+        ``config`` once reset: what a task that resets one simulator on a new ground at each
+        episode calls instead of building a new ``Simulator`` (``viscobal_env.env_core``).
         """
         if not isinstance(config, SimConfig):
             raise TypeError(f"config must be a SimConfig, got {type(config).__name__}")
         self.config = config
-        self._sp[:] = _sim_params(config)
+        self._sp = _sim_params(config)
         self._is_reset = False
 
     _VIEWS = (
